@@ -50,15 +50,13 @@ templates: setup
 bench: setup
 	$(PY) -m polysense.generator.cli bench all
 
-# The shipped checkpoint's whole recipe: generate the training set (~6 min), train 2,500 steps (~25 min), then
-# resume to 4,000 steps with 1-4 views and a lighter camera loss (~8 min); 2 CPU cores.
+# The shipped checkpoint's whole recipe: generate the training set (~6 min), then train the `cpu` preset
+# (9,000 steps, 1-6 views, ~70 min); 2 CPU cores. Rerunning resumes from runs/cpu/last.
 checkpoint: setup
 	$(PY) -m polysense.generator.cli generate --out data/train --count 450 --views 8 --resolution 64 \
 	  --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
 	  --points.uniform-count 0 --no-write-glb --seed 0
-	$(PY) -m polysense.generator.cli train --preset cpu --data-roots data/train --run-dir runs/cpu
 	$(PY) -m polysense.generator.cli train --preset cpu --data-roots data/train --run-dir runs/cpu \
-	  --steps 4000 --lr 1.5e-3 --data.max-views 4 --loss.camera 0.1 \
 	  --export model/checkpoints/polysense_small.safetensors
 
 # README / docs figures from the demo's output (run `make demo` first).

@@ -69,6 +69,11 @@ def save_model(path: str | os.PathLike, model: torch.nn.Module, meta: dict | Non
     return path
 
 
+#: Config fields added after checkpoints were first written, and what their absence means (the older
+#: architecture), so an older checkpoint keeps loading as what it is.
+_ABSENT_MEANS = {"detail_channels": (), "background_cue": False}
+
+
 def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
     cpath = config_path(path)
     if not cpath.is_file():
@@ -76,7 +81,8 @@ def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
     try:
         data = json.loads(cpath.read_text())
         fields = {f.name for f in dataclasses.fields(ModelConfig)}
-        cfg = ModelConfig(**{k: v for k, v in data["model_config"].items() if k in fields})
+        given = {k: tuple(v) if isinstance(v, list) else v for k, v in data["model_config"].items() if k in fields}
+        cfg = ModelConfig(**{**_ABSENT_MEANS, **given})
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{cpath}: malformed checkpoint config ({exc})") from exc
     return cfg, data.get("meta", {})

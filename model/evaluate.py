@@ -138,12 +138,13 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         pixel = result.pixel_gaussians.index(result.pixel_gaussians.opacities >= 0.02)
         t0 = time.perf_counter()
         try:
+            t = result.view_trusted
             pred_mesh = extract_mesh(
-                result.depth_z,
-                result.K_model_px,
-                result.cam0_from_cam,
-                result.fg_prob,
-                result.colors_rgb,
+                result.depth_z[t],
+                result.K_model_px[t],
+                result.cam0_from_cam[t],
+                result.fg_prob[t],
+                result.colors_rgb[t],
                 MeshConfig(resolution=cfg.mesh_resolution),
             )
         except ValueError as exc:  # e.g. no predicted foreground: score the mesh as missing, keep going
@@ -174,6 +175,19 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         cam0_from_world = frames.invert_rigid(obj.world_from_cam[v0])
         gt_c0c = np.stack([cam0_from_world @ obj.world_from_cam[vi] for vi in ids])
         rec_out["camera"] = M.camera_errors(result.cam0_from_cam, gt_c0c, scale=scale)
+        # symmetry-blind pose score: view k's *true* surface (GT depth) placed with the predicted pose and the
+        # GT-fitted similarity; its median distance to the GT surface / object size (0 for a perfect pose, and
+        # for any pose a symmetric object cannot tell apart from it)
+        reg = []
+        for k, vi in enumerate(ids[1:], start=1):
+            fgk = np.isfinite(obj.depth_z[vi])
+            if fgk.sum() < 3:
+                continue
+            own = frames.depth_z_to_points_cam_cv(np.where(fgk, obj.depth_z[vi], 0.0), obj.K_px[vi])[fgk] / scale
+            placed = M.apply_similarity(sim, frames.transform_points(result.cam0_from_cam[k], own))
+            reg.append(float(np.median(M.nearest_distances(placed, gt_pts)[0])) / object_size)
+        rec_out["camera"]["registration_error"] = float(np.mean(reg)) if reg else None
+        rec_out["views_left_out"] = int((~result.view_trusted).sum())
         rec_out["timings_s"] = {
             **{k: float(v) for k, v in result.timings_s.items()},
             "reconstruct_wall": t_rec,
@@ -211,6 +225,8 @@ def aggregate(records: list[dict], key_fn=lambda r: [r["views"]]) -> dict:
         row["delta_1.25"] = _mean([r["depth"]["delta_1.25"] for r in rs])
         row["rot_err_deg"] = _mean([r["camera"].get("rotation_error_deg_mean") for r in rs])
         row["trans_err"] = _mean([r["camera"].get("translation_error_mean") for r in rs])
+        row["reg_err"] = _mean([r["camera"].get("registration_error") for r in rs])
+        row["views_left_out"] = _mean([r.get("views_left_out", 0) for r in rs])
         row["time_s"] = _mean([r["timings_s"]["reconstruct_wall"] for r in rs])
         row["mesh_time_s"] = _mean([r["timings_s"]["mesh"] for r in rs])
         out[str(k)] = row
@@ -224,7 +240,7 @@ def _fmt(v, digits=3) -> str:
 def markdown_report(summary: dict) -> str:
     cols = [("runs", 0), ("count_pixel", 0), ("count_merged", 0), ("merged_chamfer", 4), ("merged_fscore@0.01", 3), ("merged_fscore@0.02", 3),
             ("merged_fscore@0.05", 3), ("pixel_fscore@0.05", 3), ("mesh_chamfer", 4), ("mesh_fscore@0.05", 3), ("normal_mean_deg", 1),
-            ("pixel_normal_mean_deg", 1), ("abs_rel", 3), ("delta_1.25", 3), ("rot_err_deg", 1), ("trans_err", 3), ("time_s", 3)]  # fmt: skip
+            ("pixel_normal_mean_deg", 1), ("abs_rel", 3), ("delta_1.25", 3), ("rot_err_deg", 1), ("trans_err", 3), ("reg_err", 3), ("views_left_out", 2), ("time_s", 3)]  # fmt: skip
     lines = ["# polysense eval", "", f"Dataset `{summary['config']['dataset']}`, checkpoint `{summary['config']['checkpoint']}`, split `{summary['config']['split']}`, "
              f"{summary['objects']} objects. Protocol: `polysense/model/metrics.py` and `model/evaluate.py` docstrings.", ""]  # fmt: skip
     for title, key in (

@@ -1,7 +1,8 @@
 """Loading user images for the model: PNG / JPEG / EXR of any size and bit depth -> float RGB (+ alpha).
 
 Colour space decision: the network is trained on the generator's 8-bit **sRGB-encoded** PNGs, so every image
-is returned **sRGB-encoded** in [0, 1]. 8/16-bit PNG and JPEG are already sRGB-encoded and are only scaled;
+is returned **sRGB-encoded** in [0, 1]. 8/16-bit PNG and JPEG are already sRGB-encoded and are only scaled (16-bit PNGs at full
+precision through pypng: Pillow reduces 16-bit RGB to 8 bits);
 EXR files hold linear radiance and are encoded with the sRGB transfer function (after clipping to [0, 1]).
 Alpha, when the file has it, is returned separately (straight, not premultiplied) in [0, 1].
 """
@@ -48,6 +49,32 @@ def _load_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return linear_to_srgb(rgb), alpha
 
 
+def _png_bit_depth(path: Path) -> int | None:
+    """Bit depth from a PNG's IHDR chunk (None if the file is not a PNG)."""
+    with open(path, "rb") as fh:
+        head = fh.read(26)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return head[24]
+
+
+def _load_png16(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """16-bit PNGs at full precision through pypng (Pillow reduces 16-bit RGB(A) to 8 bits)."""
+    import png
+
+    try:
+        width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+        arr = np.vstack([np.asarray(r, dtype=np.uint16) for r in rows]).astype(np.float32)
+    except (png.Error, OSError, ValueError, EOFError) as exc:  # a truncated/corrupt file
+        raise ValueError(f"{path}: not a readable image ({exc})") from exc
+    planes = int(info["planes"])
+    arr = arr.reshape(height, width, planes) / float((1 << int(info["bitdepth"])) - 1)
+    grey = planes in (1, 2)
+    rgb = np.repeat(arr[..., :1], 3, axis=-1) if grey else arr[..., :3]
+    alpha = arr[..., -1] if planes in (2, 4) else None
+    return np.ascontiguousarray(rgb), None if alpha is None else np.ascontiguousarray(alpha)
+
+
 def _load_pil(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     from PIL import Image, UnidentifiedImageError
 
@@ -86,6 +113,8 @@ def load_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
         raise ValueError(f"{path}: empty image file")
     if path.suffix.lower() == ".exr":
         rgb, alpha = _load_exr(path)
+    elif _png_bit_depth(path) == 16:
+        rgb, alpha = _load_png16(path)
     else:
         rgb, alpha = _load_pil(path)
     if rgb.ndim != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:

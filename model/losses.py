@@ -1,4 +1,4 @@
-"""Training losses on 3D signals, all in the first view's OpenCV camera frame.
+"""Training losses on 3D signals: per-pixel geometry in each view's own camera frame, the rest in view 0's.
 
 Scale normalization: objects are normalized (largest bbox side 1) and cameras sit 1.5-2.2 from them, so the
 absolute scale is learnable; we therefore normalize prediction and target by the **same** ground-truth
@@ -6,12 +6,14 @@ factor ``s`` = mean distance of the valid GT points to view 0's centre (per item
 loss relative to the viewing distance (DUSt3R's normalization with the GT scale shared by both sides).
 
 Terms (weights in :class:`LossConfig`):
-* ``point``: confidence-weighted regression ``c * ||p - p*|| / s - alpha * log c`` over valid GT pixels;
-* ``normal``: ``1 - cos`` on foreground pixels;
+* ``point``: confidence-weighted regression ``c * ||p - p*|| / s - alpha * log c`` over valid GT pixels, in
+  each view's own camera frame (the network's ``points_own``; the GT point map is moved there with the GT pose,
+  so geometry never pays for pose errors and the pose is learnt by the camera term alone);
+* ``normal``: ``1 - cos`` on foreground pixels (own frame);
 * ``fg``: binary cross-entropy of the foreground logit against GT coverage (alpha);
 * ``camera``: rotation geodesic angle + translation L1 / s for views 1..V-1, |log focal error| for all;
-* ``chamfer``: symmetric Chamfer (L2 distances / s) between {query means + GT-foreground pixel points,
-  subsampled} and the GT surface points (which include surfaces no input view sees);
+* ``chamfer``: symmetric Chamfer (L2 distances / s) between {query means + GT-foreground pixel points moved
+  into view 0's frame with the GT poses, subsampled} and the GT surface points (which include surfaces no input view sees);
 * ``query_opacity``: BCE of each query Gaussian's opacity against ``exp(-(d/tau)^2)``, d its (detached)
   distance to the GT surface, so stray queries fade out;
 * ``colour``: L1 of pixel colours on foreground and of query colours against the nearest coloured GT pixel
@@ -91,16 +93,18 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     n_valid = validf.sum().clamp_min(1.0)
     terms: dict[str, Tensor] = {}
 
-    # point regression (confidence-weighted)
-    err = (out.points_cam0 - batch["points_cam0"]).norm(dim=-1) / s.view(b, 1, 1, 1)
+    gt_T = batch["cam0_from_cam"]
+    gt_own, gt_n_own = own_frame_targets(batch)
+    # point regression (confidence-weighted), own camera frames
+    err = (out.points_own - gt_own).norm(dim=-1) / s.view(b, 1, 1, 1)
     conf = out.confidence
     terms["point"] = ((conf * err - cfg.conf_alpha * torch.log(conf)) * validf).sum() / n_valid
     terms["point_err"] = ((err * validf).sum() / n_valid).detach()
 
     # normals
-    gt_n = F.normalize(batch["normals_cam0"], dim=-1)
+    gt_n = F.normalize(gt_n_own, dim=-1)
     nmask = validf * (batch["normals_cam0"].norm(dim=-1) > 0.5).float()
-    cos = (out.normals_cam0 * gt_n).sum(-1)
+    cos = (out.normals_own * gt_n).sum(-1)
     terms["normal"] = ((1.0 - cos) * nmask).sum() / nmask.sum().clamp_min(1.0)
 
     # foreground
@@ -108,7 +112,6 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     terms["pixel_opacity"] = F.binary_cross_entropy(out.pixel_opacity.clamp(1e-6, 1 - 1e-6), fg)
 
     # cameras
-    gt_T = batch["cam0_from_cam"]
     if v > 1:
         rot = rotation_geodesic(out.cam0_from_cam[:, 1:, :3, :3], gt_T[:, 1:, :3, :3])
         trans = (out.cam0_from_cam[:, 1:, :3, 3] - gt_T[:, 1:, :3, 3]).abs().sum(-1) / s.view(b, 1)
@@ -124,11 +127,13 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     terms["camera"] = cam + focal
 
     # Chamfer against GT surface, query opacity and colours (per item: point counts differ)
+    R_gt, t_gt = gt_T[..., :3, :3], gt_T[..., :3, 3]
+    pix_cam0_gt_pose = torch.einsum("bvij,bvhwj->bvhwi", R_gt, out.points_own) + t_gt[:, :, None, None, :]
     cham, qop, qcol = [], [], []
     for i in range(b):
         surf = batch["surface_cam0"][i]  # [P, 3]
         vm = valid[i] & (fg[i] > 0.5)
-        pix = out.points_cam0[i][vm]  # [K, 3]
+        pix = pix_cam0_gt_pose[i][vm]  # [K, 3]
         if len(pix) > cfg.chamfer_pixel_points:
             sel = torch.randperm(len(pix), generator=generator, device=pix.device)[: cfg.chamfer_pixel_points]
             pix = pix[sel]
@@ -159,6 +164,15 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
                 ("point", "normal", "fg", "pixel_opacity", "camera", "chamfer", "query_opacity", "colour", "scale"))
     terms["total"] = total
     return terms
+
+
+def own_frame_targets(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    """GT point map and normals [B, V, H, W, 3] in each view's own camera frame (R^T (p - t), R^T n)."""
+    T = batch["cam0_from_cam"]
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    pts = torch.einsum("bvji,bvhwj->bvhwi", R, batch["points_cam0"] - t[:, :, None, None, :])
+    nrm = torch.einsum("bvji,bvhwj->bvhwi", R, batch["normals_cam0"])
+    return pts, nrm
 
 
 def _gt_own_depth(batch: dict[str, Tensor]) -> Tensor:

@@ -3,18 +3,23 @@
 Reading order (nanoGPT style, top to bottom):
 
 1. A shared per-view patch encoder (conv ``patch x patch``) plus fixed 2D sin-cos position embeddings, and a
-   learned camera token prepended to every view's tokens.
+   learned camera token prepended to every view's tokens. The encoder sees RGB (+ extra sensor channels) and,
+   by default, a background-difference channel (:func:`background_difference`).
 2. A learned *view-role* embedding: row 0 is added to every token of the reference view (input view 0),
    row 1 to every token of the other views. Nothing else tells views apart, so the network is exactly
    equivariant to permutations of views 1..V-1 (attention without cross-view positions).
 3. ``depth`` pairs of transformer blocks alternating **frame attention** (tokens of one view) and **global
    attention** (tokens of all views together), VGGT-style.
-4. Dense heads: each patch token is linearly unpatchified to ``patch^2`` feature pixels, concatenated with
-   the input image and refined by two 3x3 convolutions into, per pixel: a 3D point in view 0's OpenCV camera
-   frame + confidence, a unit normal (view 0 frame), a foreground logit, and Gaussian scale / rotation /
-   opacity / colour.
+4. Dense heads: each patch token is linearly unpatchified to ``patch^2`` feature pixels, plus the output of a
+   small convolutional U-Net over the image (:class:`DetailBranch`), concatenated with the input image and refined by two 3x3 convolutions into, per pixel: a 3D point in **the view's own**
+   OpenCV camera frame (depth along the pixel ray plus a small lateral offset) + confidence, a unit normal
+   (own frame), a foreground logit, and Gaussian scale / rotation / opacity / colour.
 5. A camera head on each view's camera token: ``cam0_from_cam`` (rotation quaternion + translation; view 0 is
    forced to the identity) and the focal length as a fraction of image width (principal point at the centre).
+   Points, normals and Gaussian rotations in view 0's frame are the own-frame ones moved by ``cam0_from_cam``
+   (:func:`with_poses` recomposes them for other poses, e.g. test-time registered ones). Geometry and pose
+   are separate outputs on purpose: own-frame geometry is single-view and learnable, the relative pose of
+   unposed views is the hard part and can be replaced at inference (model/view_alignment.py).
 6. ``num_queries`` learned 3D query tokens that cross-attend to all view tokens (and self-attend) and each
    emit ``gaussians_per_query`` Gaussians anywhere in space, placed relative to the object's anchor (the
    foreground-weighted mean of view 0's points): this is how surfaces no input view sees get Gaussians.
@@ -73,24 +78,39 @@ class ModelConfig:
     """Largest standard deviation of a pixel Gaussian (object units; the object's bbox side is 1)."""
     query_max_scale: float = 0.08
     """Largest standard deviation of a query Gaussian."""
+    background_cue: bool = True
+    """Add one internal input channel: each pixel's colour distance (max over RGB) to the image's border colour
+    (the median of its outermost pixels), i.e. a background-difference cue for object-centric captures. A
+    3x3 convolution cannot tell the background colour (random in training), the border can."""
+    detail_channels: tuple[int, ...] = (16, 32, 64)
+    """Convolutional detail branch (a small U-Net): channels at full, 1/2 and 1/4 input resolution. Its
+    decoder starts from the transformer's patch features and adds image-resolution skips, so boundaries,
+    foreground and depth relief are not limited to what one linear unpatchify of an 8x8-pixel token can
+    draw. Empty: no branch (the dense head sees the image only through two 3x3 convolutions)."""
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch:
             raise ValueError(f"ModelConfig: image_size {self.image_size} is not a multiple of patch {self.patch}")
         if self.dim % self.heads:
             raise ValueError(f"ModelConfig: dim {self.dim} is not divisible by heads {self.heads}")
+        if self.detail_channels and self.patch % (1 << (len(self.detail_channels) - 1)):
+            raise ValueError(f"ModelConfig: patch {self.patch} is not divisible by 2**{len(self.detail_channels) - 1} "
+                             f"(detail_channels {self.detail_channels})")
 
 
 @dataclasses.dataclass
 class ReconOutput:
     """Activated network outputs for a batch of B items with V views at H x W (frame: view 0's OpenCV camera)."""
 
-    points_cam0: Tensor  # [B, V, H, W, 3] per-pixel 3D point
+    points_own: Tensor  # [B, V, H, W, 3] per-pixel 3D point in the view's own camera frame
+    normals_own: Tensor  # [B, V, H, W, 3] unit normals, own camera frame
+    pixel_quats_own_wxyz: Tensor  # [B, V, H, W, 4] Gaussian rotations, own camera frame
+    points_cam0: Tensor  # [B, V, H, W, 3] = cam0_from_cam @ points_own
     confidence: Tensor  # [B, V, H, W] >= 1 (DUSt3R-style 1 + exp)
-    normals_cam0: Tensor  # [B, V, H, W, 3] unit normals
+    normals_cam0: Tensor  # [B, V, H, W, 3] unit normals, view 0's frame
     fg_logit: Tensor  # [B, V, H, W] foreground logit
     pixel_scales: Tensor  # [B, V, H, W, 3] Gaussian sigma
-    pixel_quats_wxyz: Tensor  # [B, V, H, W, 4] unit quaternions
+    pixel_quats_wxyz: Tensor  # [B, V, H, W, 4] unit quaternions, view 0's frame
     pixel_opacity: Tensor  # [B, V, H, W] in (0, 1)
     pixel_rgb: Tensor  # [B, V, H, W, 3] in (0, 1)
     cam0_from_cam: Tensor  # [B, V, 4, 4] rigid; view 0 is the identity
@@ -115,6 +135,14 @@ def sincos_pos_embed_2d(h: int, w: int, dim: int, device: torch.device) -> Tenso
     ax = xs.flatten()[:, None].float() * freqs[None]
     emb = torch.cat([ay.sin(), ay.cos(), ax.sin(), ax.cos()], -1)
     return F.pad(emb, (0, dim - emb.shape[1]))
+
+
+def background_difference(rgb: Tensor) -> Tensor:
+    """[N, 1, H, W]: max over channels of |rgb - border colour|, the border colour being the per-channel median
+    of the image's outermost rows and columns (rgb [N, 3, H, W] in [0, 1])."""
+    border = torch.cat([rgb[..., 0, :], rgb[..., -1, :], rgb[..., :, 0], rgb[..., :, -1]], -1)  # [N, 3, 2H+2W]
+    bg = border.median(-1).values[..., None, None]
+    return (rgb - bg).abs().amax(1, keepdim=True)
 
 
 class Attention(nn.Module):
@@ -169,6 +197,40 @@ class QueryLayer(nn.Module):
         return q + self.mlp(self.norm_m(q))
 
 
+class DetailBranch(nn.Module):
+    """Small U-Net over one view: an image encoder at 1, 1/2, 1/4 ... resolution and a decoder that starts from
+    the patch-token grid (upsampled) and adds the encoder's skips level by level. Its output is added to the
+    dense head's features through a zero-initialized 1x1 convolution (a freshly added branch leaves the
+    network's function unchanged)."""
+
+    def __init__(self, in_channels: int, token_dim: int, channels: tuple[int, ...], out_channels: int) -> None:
+        super().__init__()
+        self.enc = nn.ModuleList()
+        prev = in_channels
+        for i, c in enumerate(channels):
+            self.enc.append(nn.Sequential(nn.Conv2d(prev, c, 3, stride=1 if i == 0 else 2, padding=1), nn.GELU(),
+                                          nn.Conv2d(c, c, 3, padding=1), nn.GELU()))
+            prev = c
+        self.from_tokens = nn.Conv2d(token_dim, channels[-1], 1)
+        self.dec = nn.ModuleList(nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.GELU()) for c in channels)
+        self.up = nn.ModuleList(nn.Conv2d(channels[i + 1], channels[i], 1) for i in range(len(channels) - 1))
+        self.out = nn.Conv2d(channels[0], out_channels, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: Tensor, token_grid: Tensor) -> Tensor:  # x [N, C, H, W], token_grid [N, D, h, w]
+        skips = []
+        for enc in self.enc:
+            x = enc(x)
+            skips.append(x)
+        y = F.interpolate(self.from_tokens(token_grid), size=skips[-1].shape[-2:], mode="bilinear", align_corners=False)
+        y = self.dec[-1](y + skips[-1])
+        for i in range(len(skips) - 2, -1, -1):
+            y = F.interpolate(self.up[i](y), size=skips[i].shape[-2:], mode="bilinear", align_corners=False)
+            y = self.dec[i](y + skips[i])
+        return self.out(y)
+
+
 class ReconNet(nn.Module):
     """See the module docstring. ``forward(images [B, V, C, H, W]) -> ReconOutput``."""
 
@@ -176,7 +238,8 @@ class ReconNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, p = cfg.dim, cfg.patch
-        self.patch_embed = nn.Conv2d(cfg.in_channels, d, kernel_size=p, stride=p)
+        c_in = cfg.in_channels + int(cfg.background_cue)
+        self.patch_embed = nn.Conv2d(c_in, d, kernel_size=p, stride=p)
         self.camera_token = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.view_role = nn.Parameter(torch.randn(2, d) * 0.02)  # row 0: reference view, row 1: other views
         self.frame_blocks = nn.ModuleList(Block(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
@@ -185,9 +248,10 @@ class ReconNet(nn.Module):
         # dense head
         hh = cfg.head_hidden
         self.unpatch = nn.Linear(d, p * p * hh)
-        self.refine1 = nn.Conv2d(hh + cfg.in_channels, hh, 3, padding=1)
+        self.refine1 = nn.Conv2d(hh + c_in, hh, 3, padding=1)
         self.refine2 = nn.Conv2d(hh, hh, 3, padding=1)
         self.pixel_out = nn.Conv2d(hh, PIXEL_CHANNELS, 1)
+        self.detail = DetailBranch(c_in, d, tuple(cfg.detail_channels), hh) if cfg.detail_channels else None
         # camera head: quat 4, translation 3, log focal 1
         self.camera_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 8))
         # 3D queries
@@ -218,6 +282,8 @@ class ReconNet(nn.Module):
         h, w = H // p, W // p
         x_in = images.reshape(b * v, c, H, W)
         x_norm = torch.cat([x_in[:, :3] * 2.0 - 1.0, x_in[:, 3:]], 1)
+        if cfg.background_cue:
+            x_norm = torch.cat([x_norm, 2.0 * background_difference(x_in[:, :3])], 1)
 
         # 1-2. tokens [B*V, 1 + h*w, D]
         tok = self.patch_embed(x_norm).flatten(2).transpose(1, 2) + sincos_pos_embed_2d(h, w, cfg.dim, images.device)
@@ -237,6 +303,8 @@ class ReconNet(nn.Module):
         # 4. dense head: unpatchify [B*V, h*w, p*p*hh] -> [B*V, hh, H, W]
         hh = cfg.head_hidden
         feat = self.unpatch(patch_tok).view(b * v, h, w, p, p, hh).permute(0, 5, 1, 3, 2, 4).reshape(b * v, hh, H, W)
+        if self.detail is not None:
+            feat = feat + self.detail(x_norm, patch_tok.transpose(1, 2).reshape(b * v, cfg.dim, h, w))
         feat = F.gelu(self.refine1(torch.cat([feat, x_norm], 1)))
         feat = F.gelu(self.refine2(feat))
         raw = self.pixel_out(feat).permute(0, 2, 3, 1).reshape(b, v, H, W, PIXEL_CHANNELS)
@@ -253,19 +321,18 @@ class ReconNet(nn.Module):
         cam0_from_cam[..., 3, 3] = 1.0
         focal_frac = cfg.focal_frac_prior * torch.exp(cam_raw[..., 7].clamp(-3, 3))
 
-        # per-pixel activations; view 0's points start on its own pixel rays at the prior depth
+        # per-pixel activations; every view's points start on its own pixel rays at the prior depth
         u = (torch.arange(W, device=images.device) + 0.5 - W / 2) / (cfg.focal_frac_prior * W)
         vv = (torch.arange(H, device=images.device) + 0.5 - H / 2) / (cfg.focal_frac_prior * W)
         ray = torch.stack([u[None, :].expand(H, W), vv[:, None].expand(H, W), torch.ones(H, W, device=images.device)], -1)
         z = cfg.depth_prior + raw[..., 2]
-        ref_points = ray * z[..., None] + torch.cat([raw[..., :2], torch.zeros_like(raw[..., :1])], -1)
-        other_points = raw[..., :3] + torch.tensor([0.0, 0.0, cfg.depth_prior], device=images.device)
-        points = torch.where(is_ref.view(1, v, 1, 1, 1), ref_points, other_points)
+        points_own = ray * z[..., None] + torch.cat([raw[..., :2], torch.zeros_like(raw[..., :1])], -1)
         confidence = 1.0 + torch.exp(raw[..., 3].clamp(max=10.0))
-        normals = F.normalize(raw[..., 4:7] + torch.tensor([0.0, 0.0, -1.0], device=images.device), dim=-1)
+        normals_own = F.normalize(raw[..., 4:7] + torch.tensor([0.0, 0.0, -1.0], device=images.device), dim=-1)
         fg_logit = raw[..., 7]
         pixel_scales = cfg.pixel_max_scale * torch.sigmoid(raw[..., 8:11] - 1.0)
-        pixel_quats = F.normalize(raw[..., 11:15] + torch.tensor([1.0, 0, 0, 0], device=images.device), dim=-1)
+        quats_own = F.normalize(raw[..., 11:15] + torch.tensor([1.0, 0, 0, 0], device=images.device), dim=-1)
+        points, normals, pixel_quats = compose_cam0(points_own, normals_own, quats_own, cam0_from_cam)
         pixel_opacity = torch.sigmoid(raw[..., 15] + 2.0)
         rgb_in = x_in[:, :3].permute(0, 2, 3, 1).reshape(b, v, H, W, 3).clamp(0.01, 0.99)
         pixel_rgb = torch.sigmoid(torch.logit(rgb_in) + raw[..., 16:19])
@@ -286,12 +353,49 @@ class ReconNet(nn.Module):
         query_rgb = torch.sigmoid(qraw[..., 11:14])
         flat = lambda t: t.reshape(b, cfg.num_queries * g, *t.shape[3:])  # noqa: E731
         return ReconOutput(
-            points_cam0=points, confidence=confidence, normals_cam0=normals, fg_logit=fg_logit,
+            points_own=points_own, normals_own=normals_own, pixel_quats_own_wxyz=quats_own, points_cam0=points, confidence=confidence, normals_cam0=normals, fg_logit=fg_logit,
             pixel_scales=pixel_scales, pixel_quats_wxyz=pixel_quats, pixel_opacity=pixel_opacity, pixel_rgb=pixel_rgb,
             cam0_from_cam=cam0_from_cam, focal_frac=focal_frac,
             query_means=flat(query_means), query_scales=flat(query_scales), query_quats_wxyz=flat(query_quats),
             query_opacity=flat(query_opacity), query_rgb=flat(query_rgb),
         )
+
+
+def quat_mul_wxyz(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a * b of quaternions [..., 4] (w, x, y, z)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def matrix_to_quat_wxyz(R: Tensor) -> Tensor:
+    """Unit quaternions [..., 4] (w >= 0) of rotation matrices [..., 3, 3] (Shepperd's method, branch-free)."""
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    w = 0.5 * torch.sqrt((1 + m00 + m11 + m22).clamp_min(1e-12))
+    x = 0.5 * torch.sqrt((1 + m00 - m11 - m22).clamp_min(1e-12)) * torch.sign(R[..., 2, 1] - R[..., 1, 2])
+    y = 0.5 * torch.sqrt((1 - m00 + m11 - m22).clamp_min(1e-12)) * torch.sign(R[..., 0, 2] - R[..., 2, 0])
+    z = 0.5 * torch.sqrt((1 - m00 - m11 + m22).clamp_min(1e-12)) * torch.sign(R[..., 1, 0] - R[..., 0, 1])
+    return F.normalize(torch.stack([w, x, y, z], -1), dim=-1)
+
+
+def compose_cam0(points_own: Tensor, normals_own: Tensor, quats_own_wxyz: Tensor,
+                 cam0_from_cam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Own-frame per-pixel points / normals / Gaussian rotations [B, V, H, W, .] moved into view 0's frame."""
+    R, t = cam0_from_cam[..., :3, :3], cam0_from_cam[..., :3, 3]  # [B, V, 3, 3], [B, V, 3]
+    points = torch.einsum("bvij,bvhwj->bvhwi", R, points_own) + t[:, :, None, None, :]
+    normals = torch.einsum("bvij,bvhwj->bvhwi", R, normals_own)
+    q = matrix_to_quat_wxyz(R)[:, :, None, None, :].expand_as(quats_own_wxyz)
+    return points, normals, quat_mul_wxyz(q, quats_own_wxyz)
+
+
+def with_poses(out: ReconOutput, cam0_from_cam: Tensor) -> ReconOutput:
+    """``out`` with other view poses [B, V, 4, 4]: the view-0-frame pixel outputs are recomposed from the
+    own-frame ones (the query Gaussians live in view 0's frame and stay)."""
+    cam0_from_cam = cam0_from_cam.to(out.points_own.device, out.points_own.dtype)
+    points, normals, quats = compose_cam0(out.points_own, out.normals_own, out.pixel_quats_own_wxyz, cam0_from_cam)
+    return dataclasses.replace(out, points_cam0=points, normals_cam0=normals, pixel_quats_wxyz=quats,
+                               cam0_from_cam=cam0_from_cam)
 
 
 def pixel_gaussian_set(out: ReconOutput, item: int = 0, include_queries: bool = True,
@@ -305,9 +409,7 @@ def pixel_gaussian_set(out: ReconOutput, item: int = 0, include_queries: bool = 
     """
     v, H, W = out.points_cam0.shape[1:4]
     means = out.points_cam0[item].reshape(-1, 3)
-    cam_from_cam0 = torch.linalg.inv(out.cam0_from_cam[item])  # [V, 4, 4]
-    pts_own = torch.einsum("vij,vnj->vni", cam_from_cam0[:, :3, :3], out.points_cam0[item].reshape(v, -1, 3))
-    pts_own = pts_own + cam_from_cam0[:, None, :3, 3]
+    pts_own = out.points_own[item].reshape(v, -1, 3)
     focal_px = (out.focal_frac[item] * W)[:, None]  # [V, 1]
     footprint = (pts_own[..., 2].abs() / focal_px).reshape(-1)
     opacity = (out.pixel_opacity[item] * out.fg_prob[item]).reshape(-1)

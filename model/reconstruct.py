@@ -34,7 +34,7 @@ from polysense.model import checkpoint as ckpt
 from polysense.model.data import FIXED_BACKGROUND_RGB, resize_area
 from polysense.model.gaussians import GaussianSet
 from polysense.model.image_io import composite_on_background, load_image
-from polysense.model.network import ModelConfig, ReconNet, ReconOutput, pixel_gaussian_set
+from polysense.model.network import ModelConfig, ReconNet, ReconOutput, pixel_gaussian_set, with_poses
 
 ImageInput = str | os.PathLike | np.ndarray | tuple[np.ndarray, np.ndarray | None]
 Progress = Callable[[str, float], None]
@@ -69,6 +69,7 @@ class Result:
     colors_rgb: np.ndarray  # [V, S, S, 3] the network's input colours
     merged: bool
     timings_s: dict[str, float]
+    view_trusted: np.ndarray  # [V] bool: False for views registration could not place (left out of merge and mesh)
     output: ReconOutput
 
 
@@ -104,7 +105,8 @@ class Reconstructor:
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, device: str | torch.device = "cpu",
                  merge: bool = True, max_gaussians: int | None = None,
-                 model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 2.0) -> None:
+                 model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 2.0,
+                 carve_dilate_px: int | None = 2) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -116,6 +118,10 @@ class Reconstructor:
         self.consistency_footprints = consistency_footprints
         """Before merging, drop Gaussians of views >= 1 farther than this many footprints from view 0's and the
         query Gaussians (merge.consistency_filter; 0 disables)."""
+        self.carve_dilate_px = carve_dilate_px
+        """Multi-view silhouette carving before merging (model/silhouette.py): Gaussians that project onto the
+        predicted background of another view, its mask grown by this many pixels, are dropped; so are views
+        that registration could not place (``trusted`` False). None disables both."""
         self.alignment_info: list[dict] = []
         self.views: list[PreparedView] = []
 
@@ -166,13 +172,17 @@ class Reconstructor:
         t0 = time.perf_counter()
         with torch.inference_mode():
             pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
-        gaussians, merged = self._merge(pixel_set, progress)
+        timings["pixel_set"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        carved = self._carve(pixel_set, out) if len(self.views) > 1 and self.carve_dilate_px is not None else pixel_set
+        timings["carve"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        gaussians, merged = self._merge(carved, progress)
         timings["merge"] = time.perf_counter() - t0
 
         S = self.cfg.image_size
         cam0_from_cam = out.cam0_from_cam[0].double().cpu().numpy()
-        focal = out.focal_frac[0].double().cpu().numpy() * S
-        K_model = np.stack([np.array([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1.0]]) for f in focal])
+        K_model = model_intrinsics(out)
         cams = []
         for v, pv in enumerate(self.views):
             K_orig = frames.crop_K(frames.scale_K(K_model[v], pv.side / S, pv.side / S), pv.pad_left, pv.pad_top)
@@ -181,16 +191,40 @@ class Reconstructor:
             T = cam0_from_cam[v].copy()
             T[:3, :3] = U @ Vt
             cams.append(Camera(K_orig, T, pv.width, pv.height))
-        pts = out.points_cam0[0].double().cpu().numpy()  # [V, S, S, 3]
-        cam_from_cam0 = frames.invert_rigid(cam0_from_cam)
-        depth = np.einsum("vk,vhwk->vhw", cam_from_cam0[:, 2, :3], pts) + cam_from_cam0[:, 2, 3][:, None, None]
+        depth = out.points_own[0, ..., 2].double().cpu().numpy()  # [V, S, S] z in each view's own camera
         return Result(
             gaussians=gaussians, pixel_gaussians=pixel_set, cameras=cams, K_model_px=K_model, cam0_from_cam=cam0_from_cam,
             depth_z=depth.astype(np.float32), fg_prob=out.fg_prob[0].float().cpu().numpy(),
             normals_cam0=out.normals_cam0[0].float().cpu().numpy(),
             colors_rgb=np.stack([v.image for v in self.views]).astype(np.float32),
-            merged=merged, timings_s=timings, output=out,
+            merged=merged, timings_s=timings, output=out, view_trusted=self._trusted(len(self.views)),
         )
+
+    def _trusted(self, v: int) -> np.ndarray:
+        trusted = np.ones(v, bool)
+        if self.carve_dilate_px is not None:
+            for rec in self.alignment_info:
+                trusted[rec["view"]] = rec.get("trusted", True)
+        return trusted
+
+    def _carve(self, g: GaussianSet, out: ReconOutput) -> GaussianSet:
+        """Drop untrusted views' Gaussians, then everything outside a trusted view's (grown) silhouette."""
+        from polysense.model.silhouette import silhouette_keep
+
+        v = out.points_own.shape[1]
+        trusted = self._trusted(v)
+        view = g.view_index.cpu().numpy()
+        keep = (view < 0) | trusted[np.clip(view, 0, v - 1)]
+        views = np.flatnonzero(trusted)
+        fg = out.fg_prob[0].float().cpu().numpy()[views] > 0.5
+        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
+        K = model_intrinsics(out)[views]
+        src = np.full(len(view), -2)  # index into `views` (-1: queries, -2: a dropped view)
+        for j, vi in enumerate(views):
+            src[view == vi] = j
+        src[view < 0] = -1
+        keep &= silhouette_keep(g.means.double().cpu().numpy(), T, K, fg, src, dilate_px=int(self.carve_dilate_px))
+        return g.index(torch.from_numpy(keep))
 
     def _merge(self, pixel_set: GaussianSet, progress: Progress) -> tuple[GaussianSet, bool]:
         progress("merge", 0.0)
@@ -201,7 +235,7 @@ class Reconstructor:
         if self.merge and merge_gaussians is not None:
             from polysense.model.merge import consistency_filter
 
-            consistent = consistency_filter(pixel_set, self.consistency_footprints)
+            consistent = consistency_filter(pixel_set, self.consistency_footprints) if self.consistency_footprints > 0 else pixel_set
             g = merge_gaussians(consistent, MergeConfig(max_count=self.max_gaussians))
             progress("merge", 1.0)
             return g, True
@@ -215,34 +249,23 @@ class Reconstructor:
         return g, False
 
 
-def _quat_mul_wxyz(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product a * b of quaternions [..., 4] (w, x, y, z)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
 def _realign_views(out: ReconOutput) -> tuple[ReconOutput, list[dict]]:
-    """Replace the network's poses of views 1..V-1 by registered ones, moving their per-pixel outputs along."""
+    """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along)."""
     from polysense.model.view_alignment import align_views
 
     T_pred = out.cam0_from_cam[0].double().cpu().numpy()  # [V, 4, 4]
-    pts = out.points_cam0[0].double().cpu().numpy()  # [V, H, W, 3]
-    own = np.einsum("vij,vhwj->vhwi", frames.invert_rigid(T_pred)[:, :3, :3], pts) + frames.invert_rigid(T_pred)[:, None, None, :3, 3]
+    own = out.points_own[0].double().cpu().numpy()  # [V, H, W, 3]
     q_keep = out.query_opacity[0].cpu().numpy() >= 0.3
-    T_new, info = align_views(own, out.fg_prob[0].cpu().numpy(), T_pred, out.query_means[0].double().cpu().numpy()[q_keep])
-    delta = T_new @ frames.invert_rigid(T_pred)  # [V, 4, 4] cam0_new <- cam0_pred
-    dev, dt = out.points_cam0.device, out.points_cam0.dtype
-    d_R = torch.from_numpy(delta[:, :3, :3]).to(dev, dt)  # [V, 3, 3]
-    d_t = torch.from_numpy(delta[:, :3, 3]).to(dev, dt)
-    d_q = torch.from_numpy(frames.matrix_to_quat_wxyz(delta[:, :3, :3])).to(dev, dt)  # [V, 4]
-    new_points = torch.einsum("vij,bvhwj->bvhwi", d_R, out.points_cam0) + d_t[None, :, None, None]
-    new_normals = torch.einsum("vij,bvhwj->bvhwi", d_R, out.normals_cam0)
-    new_quats = _quat_mul_wxyz(d_q[None, :, None, None].expand_as(out.pixel_quats_wxyz), out.pixel_quats_wxyz)
-    new_T = torch.from_numpy(T_new).to(dev, out.cam0_from_cam.dtype)[None]
-    return dataclasses.replace(out, points_cam0=new_points, normals_cam0=new_normals, pixel_quats_wxyz=new_quats,
-                               cam0_from_cam=new_T), info
+    T_new, info = align_views(own, out.fg_prob[0].cpu().numpy(), T_pred, out.query_means[0].double().cpu().numpy()[q_keep],
+                              K_px=model_intrinsics(out))
+    return with_poses(out, torch.from_numpy(T_new)[None]), info
+
+
+def model_intrinsics(out: ReconOutput, item: int = 0) -> np.ndarray:
+    """Predicted K [V, 3, 3] at the network's pixel grid (fx = fy = focal_frac x width, centred principal point)."""
+    S = out.points_own.shape[-2]
+    focal = out.focal_frac[item].double().cpu().numpy() * S
+    return np.stack([np.array([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1.0]]) for f in focal])
 
 
 def write_ply(path: Path, g: GaussianSet) -> Path:
@@ -308,8 +331,9 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
             report_extra["mesh_error"] = f"mesh extractor unavailable: {exc}"
         else:
             try:
-                mesh = extract_mesh(result.depth_z, result.K_model_px, result.cam0_from_cam, result.fg_prob,
-                                    result.colors_rgb, MeshConfig(watertight=watertight_mesh))
+                t = result.view_trusted
+                mesh = extract_mesh(result.depth_z[t], result.K_model_px[t], result.cam0_from_cam[t], result.fg_prob[t],
+                                    result.colors_rgb[t], MeshConfig(watertight=watertight_mesh))
             except ValueError as exc:  # e.g. no foreground predicted: the Gaussians are still written
                 report_extra["mesh_error"] = f"mesh extraction failed: {exc}"
             else:
@@ -327,6 +351,8 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
         "checkpoint": str(checkpoint or ckpt.DEFAULT_CHECKPOINT) if reconstructor is None else "<in memory>",
         "model_image_size": rec.cfg.image_size, "device": str(rec.device), "torch_threads": torch.get_num_threads(),
         "merged": result.merged, "timings_s": timings,
+        "views_left_out": [int(i) for i in np.flatnonzero(~result.view_trusted)],
+        "alignment": [{k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()} for r in rec.alignment_info],
         "counts": {"pixel_gaussians": n_pix, "query_gaussians": len(result.pixel_gaussians) - n_pix,
                    "written_gaussians": len(result.gaussians)},
         "peak_memory_mb": _peak_rss_mb(), **report_extra,

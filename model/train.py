@@ -70,10 +70,17 @@ class TrainConfig:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     resume: bool = True
     """Continue from <run_dir>/last when it exists."""
+    init_from: str = ""
+    """Start a new run (not a resume) from these weights (.safetensors with the same architecture), with a
+    fresh optimizer and schedule: fine-tuning."""
     export: str = ""
     """Also copy the final weights (+ .json) to this .safetensors path (e.g. the shipped checkpoint)."""
     progress: bool = True
     """Show a tqdm progress bar (rank 0)."""
+
+
+#: Modules that ``--init-from`` may find missing in an older checkpoint (added later, zero-initialized outputs).
+_GROWABLE = ("detail.",)
 
 
 def preset(name: str) -> TrainConfig:
@@ -81,13 +88,13 @@ def preset(name: str) -> TrainConfig:
     if name == "tiny":
         return TrainConfig(
             model=ModelConfig(image_size=32, patch=8, dim=32, heads=2, depth=1, head_hidden=8, num_queries=16,
-                              gaussians_per_query=2, query_layers=1),
+                              gaussians_per_query=2, query_layers=1, detail_channels=(8, 16)),
             data=DataConfig(image_size=32, max_views=4, surface_points=512, colour_points=256),
             loss=LossConfig(chamfer_pixel_points=256), steps=20, batch_size=2, warmup_steps=2, val_every=10,
             val_objects=2, val_views=2, ckpt_every=10, progress=False,
         )
     if name == "cpu":
-        return TrainConfig()
+        return TrainConfig(steps=9000, lr=1e-3, data=DataConfig(max_views=6), loss=LossConfig(camera=0.1, fg=1.0))
     if name == "gpu":
         return TrainConfig(batch_size=32, steps=20000, lr=8e-4, warmup_steps=500, val_every=1000, ckpt_every=1000,
                            num_workers=6, val_objects=64)
@@ -241,6 +248,15 @@ def train(cfg: TrainConfig) -> dict:
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_step, curve = 0, []
     last = run_dir / "last" / "model.safetensors"
+    if cfg.init_from and not (cfg.resume and last.is_file()):
+        missing, unexpected = model.load_state_dict(ckpt.read_safetensors(Path(cfg.init_from)), strict=False)
+        new_modules = [k for k in missing if not k.startswith(_GROWABLE)]
+        if new_modules or unexpected:
+            raise ValueError(f"{cfg.init_from}: weights do not fit --model (missing {new_modules[:5]}, "
+                             f"unexpected {unexpected[:5]})")
+        if missing and is_main:
+            print(f"init_from {cfg.init_from}: {len(missing)} tensors of added modules start fresh "
+                  f"({sorted({k.split('.')[0] for k in missing})})")
     if cfg.resume and last.is_file():
         state = ckpt.read_safetensors(last)
         model.load_state_dict(state)

@@ -1,12 +1,18 @@
 """Test-time alignment of the per-view predictions into the first view's frame (no input poses).
 
-The network predicts, per view, a point map and a camera ``cam0_from_cam``. The point map in the view's
-*own* camera frame (``inv(cam0_from_cam) @ points_cam0``) is single-view geometry and comparatively reliable;
-the relative pose is the hard part for a small network (symmetric objects, little texture). This module
-re-estimates each view's pose by registering its own-frame foreground points against a reference cloud in
-view 0's frame (view 0's points, the query Gaussians that complete the unseen sides, and the views already
-aligned), trying the network's pose and a grid of orbit hypotheses (rotations about the object centre, as
-the views of an object-centric capture are), each refined by trimmed ICP; the lowest trimmed residual wins.
+The network predicts, per view, a point map in the view's *own* camera frame (single-view geometry) and a
+camera ``cam0_from_cam``; the relative pose is the hard part for a small network (symmetric objects,
+little texture). This module re-estimates each view's pose by registering its own-frame foreground points
+against a reference cloud in view 0's frame (view 0's points, the query Gaussians that complete the unseen
+sides, and the views already aligned). Hypotheses: the network's pose and a grid of orbit poses (rotations
+about the object centre, as the views of an object-centric capture are), each refined by trimmed ICP.
+
+Score of a hypothesis (lowest wins): the trimmed ICP residual relative to the reference's size, plus
+``silhouette_weight`` x the silhouette disagreement (:mod:`polysense.model.silhouette`): the fraction of
+the reference cloud that projects onto view i's predicted background and of view i's points that project
+onto view 0's background. The silhouette term needs no shared visible surface, which is what opposite
+views lack. A view whose best silhouette disagreement stays above ``max_silhouette_cost`` is flagged
+``trusted: False`` (the caller may leave it out rather than merge a misregistered view).
 
 Everything is numpy + scipy (cKDTree); randomness (subsampling) comes from an explicit ``rng``.
 """
@@ -17,15 +23,16 @@ import dataclasses
 
 import numpy as np
 from polysense.generator import frames
+from polysense.model.silhouette import inside_silhouette
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 
 @dataclasses.dataclass(frozen=True)
 class AlignConfig:
-    azimuth_steps: int = 12
+    azimuth_steps: int = 24
     """Orbit hypotheses: rotations about the reference up axis (view 0's -Y) in this many steps."""
-    tilts_deg: tuple[float, ...] = (-30.0, 0.0, 30.0)
+    tilts_deg: tuple[float, ...] = (-40.0, -20.0, 0.0, 20.0, 40.0)
     """Elevation changes (rotations about view 0's X axis) combined with each azimuth."""
     icp_iters: int = 10
     trim: float = 0.7
@@ -34,12 +41,19 @@ class AlignConfig:
     max_points: int = 800
     """Source points per view (random subsample)."""
     coarse_points: int = 150
-    coarse_iters: int = 3
-    refine_top: int = 3
-    """Coarse-to-fine: every hypothesis gets ``coarse_iters`` ICP steps on ``coarse_points`` points; the best
-    ``refine_top`` are refined with ``icp_iters`` steps on all ``max_points``."""
+    coarse_iters: int = 0
+    refine_top: int = 4
+    """Coarse-to-fine: every hypothesis is scored after ``coarse_iters`` ICP steps on ``coarse_points`` points
+    (0: as placed, so the silhouette term judges the orbit pose itself); the best ``refine_top`` are refined
+    with ``icp_iters`` steps on all ``max_points`` and the better of (placed, refined) is kept."""
+    silhouette_dilate_px: int = 1
+    """Masks are grown by this many pixels for the silhouette term (pixel quantization, soft borders)."""
     query_min_opacity: float = 0.3
     """Query Gaussians at least this opaque join the reference cloud."""
+    silhouette_weight: float = 1.0
+    """Weight of the silhouette disagreement (a fraction in [0, 1]) against the relative ICP residual."""
+    max_silhouette_cost: float = 0.35
+    """Views whose best silhouette disagreement exceeds this are reported untrusted."""
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -54,10 +68,19 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return out
 
 
+def trimmed_residual(src: np.ndarray, tree: cKDTree, T: np.ndarray, trim: float) -> float:
+    """Mean of the ``trim`` fraction of smallest nearest-neighbour distances of ``T @ src`` to the tree."""
+    d, _ = tree.query(frames.transform_points(T, src))
+    keep = max(3, int(trim * len(src)))
+    return float(np.sort(d)[:keep].mean())
+
+
 def trimmed_icp(src: np.ndarray, tree: cKDTree, ref: np.ndarray, init: np.ndarray, cfg: AlignConfig) -> tuple[np.ndarray, float]:
     """Refine ``init`` (ref_from_src 4x4) by trimmed point-to-point ICP; returns (transform, residual)."""
     T = init.copy()
     keep = max(3, int(cfg.trim * len(src)))
+    if cfg.icp_iters <= 0:
+        return T, trimmed_residual(src, tree, T, cfg.trim)
     residual = np.inf
     for _ in range(cfg.icp_iters):
         moved = frames.transform_points(T, src)
@@ -83,13 +106,50 @@ def orbit_hypotheses(src_centre: np.ndarray, ref_centre: np.ndarray, cfg: AlignC
     return out
 
 
+def silhouette_cost(T: np.ndarray, src: np.ndarray, ref: np.ndarray, K_i: np.ndarray, K_0: np.ndarray,
+                    fg_i: np.ndarray, fg_0: np.ndarray) -> float:
+    """Mean of: the fraction of ``ref`` (view 0 frame) outside view i's silhouette when view i sits at
+    ``T`` (cam0_from_cam_i), and the fraction of ``src`` (view i frame) outside view 0's silhouette."""
+    out_i = 1.0 - inside_silhouette(ref, T, K_i, fg_i).mean()
+    out_0 = 1.0 - inside_silhouette(frames.transform_points(T, src), np.eye(4), K_0, fg_0).mean()
+    return 0.5 * float(out_i + out_0)
+
+
+def _pattern_search(T: np.ndarray, best: float, objective, pivot: np.ndarray, size: float,
+                    steps_deg: tuple[float, ...] = (8.0, 4.0, 2.0), shift_frac: float = 0.1) -> tuple[float, np.ndarray]:
+    """Greedy coordinate search: rotations about ``pivot`` (3 axes) and shifts (3 axes) of decreasing size,
+    kept while they lower ``objective(T)``. Returns (best value, best T)."""
+    for step in steps_deg:
+        improved = True
+        while improved:
+            improved = False
+            for axis in range(6):
+                for sign in (1.0, -1.0):
+                    D = np.eye(4)
+                    if axis < 3:
+                        rv = np.zeros(3)
+                        rv[axis] = sign * np.radians(step)
+                        D[:3, :3] = Rotation.from_rotvec(rv).as_matrix()
+                        D[:3, 3] = pivot - D[:3, :3] @ pivot
+                    else:
+                        D[axis - 3, 3] = sign * shift_frac * size * step / steps_deg[0]
+                    cand = D @ T
+                    val = objective(cand)
+                    if val < best - 1e-9:
+                        best, T, improved = val, cand, True
+    return best, T
+
+
 def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred: np.ndarray, query_points: np.ndarray,
-                cfg: AlignConfig | None = None, rng: np.random.Generator | None = None) -> tuple[np.ndarray, list[dict]]:
+                cfg: AlignConfig | None = None, rng: np.random.Generator | None = None,
+                K_px: np.ndarray | None = None) -> tuple[np.ndarray, list[dict]]:
     """New ``cam0_from_cam`` [V,4,4] for every view (view 0 stays the identity).
 
     points_own: [V,H,W,3] each view's predicted points in its own OpenCV camera frame; fg_prob: [V,H,W];
     cam0_from_cam_pred: [V,4,4] the network's poses (one of the hypotheses); query_points: [Q,3] in view 0's
-    frame. Returns the poses and per-view diagnostics (residual of the network pose and of the chosen one).
+    frame; K_px: [V,3,3] intrinsics at the point maps' pixel grid (None: no silhouette term). Returns the
+    poses and per-view diagnostics (score, residual and silhouette cost of the network pose and of the
+    chosen one, ``trusted``).
     """
     cfg = cfg or AlignConfig()
     rng = rng or np.random.default_rng(0)
@@ -100,29 +160,60 @@ def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred:
         ref_parts.append(np.asarray(query_points, np.float64))
     ref = np.concatenate(ref_parts).astype(np.float64)
     poses = np.repeat(np.eye(4)[None], v, 0)
-    info: list[dict] = [{"view": 0, "method": "reference"}]
+    info: list[dict] = [{"view": 0, "method": "reference", "trusted": True}]
     if len(ref) < 10:
-        return np.asarray(cam0_from_cam_pred, np.float64), info + [{"view": i, "method": "network (empty reference)"} for i in range(1, v)]
-    ref_centre = ref.mean(0)
+        return np.asarray(cam0_from_cam_pred, np.float64), info + [
+            {"view": i, "method": "network (empty reference)", "trusted": False} for i in range(1, v)]
+    use_sil = K_px is not None and cfg.silhouette_weight > 0
+    if use_sil:
+        from polysense.model.silhouette import dilate_masks
+
+        sil_masks = dilate_masks(fg, cfg.silhouette_dilate_px)
     for i in range(1, v):
         src = points_own[i][fg[i]].astype(np.float64)
         if len(src) < 10:
             poses[i] = cam0_from_cam_pred[i]
-            info.append({"view": i, "method": "network (no foreground)"})
+            info.append({"view": i, "method": "network (no foreground)", "trusted": False})
             continue
         if len(src) > cfg.max_points:
             src = src[rng.choice(len(src), cfg.max_points, replace=False)]
+        ref_centre = ref.mean(0)
+        size = float(np.sqrt(((ref - ref_centre) ** 2).sum(1).mean())) + 1e-9
         tree = cKDTree(ref)
-        T_net, r_net = trimmed_icp(src, tree, ref, np.asarray(cam0_from_cam_pred[i], np.float64), cfg)
-        best_T, best_r, method = T_net, r_net, "network pose + ICP"
-        coarse_cfg = dataclasses.replace(cfg, icp_iters=cfg.coarse_iters)
+        ref_few = ref[rng.choice(len(ref), min(len(ref), 400), replace=False)]
+
+        def score(T: np.ndarray, r: float) -> tuple[float, float]:
+            sil = silhouette_cost(T, few, ref_few, K_px[i], K_px[0], sil_masks[i], sil_masks[0]) if use_sil else 0.0
+            return r / size + cfg.silhouette_weight * sil, sil
+
         few = src[rng.choice(len(src), min(cfg.coarse_points, len(src)), replace=False)]
-        coarse = [trimmed_icp(few, tree, ref, T0, coarse_cfg) for T0 in orbit_hypotheses(src.mean(0), ref_centre, cfg)]
-        for T0, _ in sorted(coarse, key=lambda tr: tr[1])[: cfg.refine_top]:
-            T, r = trimmed_icp(src, tree, ref, T0, cfg)
-            if r < best_r:
-                best_T, best_r, method = T, r, "orbit search + ICP"
-        poses[i] = best_T
-        info.append({"view": i, "method": method, "residual": best_r, "network_residual": r_net})
-        ref = np.concatenate([ref, frames.transform_points(best_T, src)])  # later views see more surface
+        T_net, r_net = trimmed_icp(src, tree, ref, np.asarray(cam0_from_cam_pred[i], np.float64), cfg)
+        s_net, sil_net = score(T_net, r_net)
+        best = (s_net, T_net, r_net, sil_net, "network pose + ICP")
+        coarse_cfg = dataclasses.replace(cfg, icp_iters=cfg.coarse_iters)
+        # object centres: the completed reference's mean; for view i the same offset behind its visible surface
+        src_centre = np.array([*src[:, :2].mean(0), np.median(src[:, 2]) + ref_centre[2] - np.median(ref_parts[0][:, 2])]) \
+            if len(ref_parts[0]) else src.mean(0)
+        coarse = [trimmed_icp(few, tree, ref, T0, coarse_cfg) for T0 in orbit_hypotheses(src_centre, ref_centre, cfg)]
+        ranked = sorted(((*score(T0, r0), T0) for T0, r0 in coarse), key=lambda x: x[0])
+        for _, _, T0 in ranked[: cfg.refine_top]:
+            for T, r in (trimmed_icp(src, tree, ref, T0, cfg), (T0, trimmed_residual(src, tree, T0, cfg.trim))):
+                sc, sil = score(T, r)
+                if sc < best[0]:
+                    best = (sc, T, r, sil, "orbit search + ICP")
+        if use_sil:  # local pattern search on the score (small rotations about the object, small shifts)
+            sc, T = _pattern_search(best[1], best[0], lambda T: score(T, trimmed_residual(few, tree, T, cfg.trim))[0],
+                                    frames.transform_points(best[1], src).mean(0), size)
+            if sc < best[0]:
+                r = trimmed_residual(src, tree, T, cfg.trim)
+                sc, sil = score(T, r)
+                if sc < best[0]:
+                    best = (sc, T, r, sil, best[4] + " + silhouette refinement")
+        sc, T, r, sil, method = best
+        trusted = (not use_sil) or sil <= cfg.max_silhouette_cost
+        poses[i] = T
+        info.append({"view": i, "method": method, "score": sc, "residual": r, "silhouette_cost": sil,
+                     "network_score": s_net, "network_residual": r_net, "trusted": bool(trusted)})
+        if trusted:
+            ref = np.concatenate([ref, frames.transform_points(T, src)])  # later views see more surface
     return poses, info

@@ -67,3 +67,20 @@ def test_corrupt_file_raises_value_error_naming_it(tmp_path, name, data):
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.png"):
         load_image(tmp_path / "nope.png")
+
+
+def test_png_16bit_rgb_and_rgba_keep_full_precision(tmp_path, rng):
+    import png
+
+    rgba = rng.integers(0, 65536, (6, 7, 4)).astype(np.uint16)
+    png.from_array(rgba[..., :3].reshape(6, 21), "RGB;16").save(tmp_path / "rgb16.png")
+    png.from_array(rgba.reshape(6, 28), "RGBA;16").save(tmp_path / "rgba16.png")
+    rgb, alpha = load_image(tmp_path / "rgb16.png")
+    assert alpha is None
+    np.testing.assert_allclose(rgb, rgba[..., :3] / 65535.0, atol=1e-6)  # 8-bit would be off by up to 1/510
+    rgb, alpha = load_image(tmp_path / "rgba16.png")
+    np.testing.assert_allclose(rgb, rgba[..., :3] / 65535.0, atol=1e-6)
+    np.testing.assert_allclose(alpha, rgba[..., 3] / 65535.0, atol=1e-6)
+    (tmp_path / "cut16.png").write_bytes((tmp_path / "rgb16.png").read_bytes()[:60])  # truncated
+    with pytest.raises(ValueError, match="cut16.png"):
+        load_image(tmp_path / "cut16.png")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 from polysense.generator import frames
-from polysense.model.network import ModelConfig, ReconNet, pixel_gaussian_set, quat_wxyz_to_matrix
+from polysense.model.network import (ModelConfig, ReconNet, background_difference, matrix_to_quat_wxyz, pixel_gaussian_set,
+                                       quat_wxyz_to_matrix, with_poses)
 from polysense.model.train import preset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -83,3 +84,44 @@ def test_quaternion_matrix_matches_frames_reference(rng):
     q = rng.normal(size=(20, 4))
     ours = quat_wxyz_to_matrix(torch.from_numpy(q)).numpy()
     np.testing.assert_allclose(ours, frames.quat_wxyz_to_matrix(q), atol=1e-12)
+
+
+def test_matrix_to_quat_inverts_quat_to_matrix(rng):
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.sign(q[:, :1])  # w >= 0 representative
+    R = quat_wxyz_to_matrix(torch.from_numpy(q))
+    np.testing.assert_allclose(matrix_to_quat_wxyz(R).numpy(), q, atol=1e-6)
+
+
+def test_view0_frame_outputs_are_the_own_frame_ones_moved_by_the_pose(rng):
+    m = tiny_model()
+    s = m.cfg.image_size
+    with torch.no_grad():
+        out = m(torch.rand(1, 3, 3, s, s))
+    torch.testing.assert_close(out.points_cam0[:, 0], out.points_own[:, 0])  # view 0 is the reference frame
+    # any other poses: points, normals and Gaussian rotations follow, rigidly
+    T = torch.eye(4).repeat(1, 3, 1, 1)
+    T[0, 1, :3, :3] = torch.from_numpy(frames.quat_wxyz_to_matrix(np.array([0.3, 0.5, -0.2, 0.7]) / np.linalg.norm([0.3, 0.5, -0.2, 0.7])))
+    T[0, 1, :3, 3] = torch.tensor([0.4, -0.1, 0.2])
+    moved = with_poses(out, T)
+    p_own = out.points_own[0, 1].reshape(-1, 3).double().numpy()
+    expected = frames.transform_points(T[0, 1].double().numpy(), p_own)
+    np.testing.assert_allclose(moved.points_cam0[0, 1].reshape(-1, 3).numpy(), expected, atol=1e-5)
+    np.testing.assert_allclose(moved.normals_cam0[0, 1].reshape(-1, 3).numpy(),
+                               out.normals_own[0, 1].reshape(-1, 3).numpy() @ T[0, 1, :3, :3].numpy().T, atol=1e-5)
+    R_g = quat_wxyz_to_matrix(moved.pixel_quats_wxyz[0, 1].reshape(-1, 4))
+    R_own = quat_wxyz_to_matrix(out.pixel_quats_own_wxyz[0, 1].reshape(-1, 4))
+    torch.testing.assert_close(R_g, T[0, 1, :3, :3] @ R_own, atol=1e-5, rtol=0)
+    torch.testing.assert_close(moved.query_means, out.query_means)  # queries live in view 0's frame
+
+
+def test_background_difference_is_zero_on_the_border_colour():
+    img = torch.zeros(1, 3, 16, 16)
+    img[:, 2] = 0.8  # blue background
+    img[:, :, 5:9, 6:12] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]  # red object
+    d = background_difference(img)[0, 0]
+    assert float(d[0].abs().max()) == 0.0 and float(d[5:9, 6:12].min()) > 0.5
+    mask = torch.ones(16, 16, dtype=torch.bool)
+    mask[5:9, 6:12] = False
+    assert float(d[mask].max()) == 0.0

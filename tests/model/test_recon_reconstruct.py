@@ -113,3 +113,28 @@ def test_add_views_one_at_a_time_matches_all_at_once(setup):
     assert len(res_inc.gaussians) == len(res_all.gaussians)
     torch.testing.assert_close(res_inc.gaussians.means, res_all.gaussians.means, atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(res_inc.cam0_from_cam, res_all.cam0_from_cam, atol=1e-5)
+
+
+def test_same_image_twice_registers_onto_itself(setup):
+    """A repeated image has the same own-frame geometry: registration puts it onto view 0 (identity pose),
+    carving changes nothing and merging fuses the duplicates, so the count stays that of one image."""
+    root, path = setup
+    img = root / "fake-box-000" / "rgb" / "0000.png"
+    model, _ = ckpt.load_model(path)
+    with torch.no_grad():  # an untrained network predicts no foreground: make every pixel foreground
+        model.pixel_out.bias[7] = 3.0
+    rec = Reconstructor(model=model)
+    once, twice = rec.reconstruct([img]), rec.reconstruct([img, img])
+    np.testing.assert_allclose(twice.cam0_from_cam[1], np.eye(4), atol=1e-4)
+    assert twice.view_trusted.all()
+    assert abs(len(twice.gaussians) - len(once.gaussians)) <= 0.1 * len(once.gaussians)
+
+
+def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
+    root, path = setup
+    imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
+    reconstruct_files(imgs, tmp_path, path, outputs=("gaussians",))
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert [a["view"] for a in report["alignment"]] == [0, 1, 2]
+    assert all(0 <= v < 3 for v in report["views_left_out"])
+    assert {"carve", "merge", "align_views", "network"} <= set(report["timings_s"])

@@ -1,0 +1,80 @@
+"""Silhouette consistency: do 3D points (view 0's frame) project inside the predicted foreground of posed views?
+
+An object lies inside the visual cone of every view's silhouette, so a point that projects onto predicted
+background in some view is either a floater or sits in a misregistered view. Two users:
+
+* :mod:`polysense.model.view_alignment` scores pose hypotheses by how much of the reference cloud (the
+  completed object of view 0) falls outside view i's silhouette and vice versa: a cue that needs no surface
+  overlap between the views (opposite views share no visible surface, but their silhouettes still constrain
+  each other);
+* :func:`silhouette_keep` is the multi-view carving step before merging: Gaussians outside the (slightly
+  dilated) silhouette of any view are dropped, so every added view can only tighten the shape.
+
+Conventions: per view ``cam0_from_cam`` [V,4,4] (OpenCV axes), pinhole ``K_px`` [V,3,3] at the mask's pixel
+grid, masks ``fg`` [V,H,W] bool. A point projects to pixel ``(floor(u), floor(v))`` with
+``u = fx x / z + cx`` (pixel centres at +0.5). Points behind a camera or outside its image are *outside*
+that view's silhouette (object-centric captures keep the object in frame). numpy only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from polysense.generator import frames
+from scipy import ndimage
+
+
+def project_to_pixels(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer pixel (col, row) [N] and z [N] of points [N,3] in one view (cam0_from_cam [4,4], K [3,3])."""
+    p = frames.transform_points(frames.invert_rigid(cam0_from_cam), points_cam0)
+    z = p[:, 2]
+    safe = np.where(z > 1e-9, z, 1.0)
+    u = K_px[0, 0] * p[:, 0] / safe + K_px[0, 2]
+    v = K_px[1, 1] * p[:, 1] / safe + K_px[1, 2]
+    return np.floor(u).astype(np.int64), np.floor(v).astype(np.int64), z
+
+
+def inside_silhouette(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Bool [N]: the point is in front of the camera and lands on a foreground pixel of ``fg`` [H,W]."""
+    H, W = fg.shape
+    col, row, z = project_to_pixels(np.asarray(points_cam0, np.float64), cam0_from_cam, K_px)
+    ok = (z > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    out = np.zeros(len(col), bool)
+    out[ok] = fg[row[ok], col[ok]]
+    return out
+
+
+def inside_silhouette_reference(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Slow twin of :func:`inside_silhouette` (one point at a time, explicit matrix inverse)."""
+    cam_from_cam0 = np.linalg.inv(cam0_from_cam)
+    out = []
+    for p in np.asarray(points_cam0, np.float64):
+        x, y, z = (cam_from_cam0 @ np.append(p, 1.0))[:3]
+        if z <= 1e-9:
+            out.append(False)
+            continue
+        c, r = int(np.floor(K_px[0, 0] * x / z + K_px[0, 2])), int(np.floor(K_px[1, 1] * y / z + K_px[1, 2]))
+        out.append(bool(0 <= c < fg.shape[1] and 0 <= r < fg.shape[0] and fg[r, c]))
+    return np.array(out, bool)
+
+
+def dilate_masks(fg: np.ndarray, pixels: int) -> np.ndarray:
+    """Masks [V,H,W] grown by ``pixels`` (a square structuring element per view); 0 returns them unchanged."""
+    if pixels <= 0:
+        return fg.astype(bool)
+    st = np.ones((2 * pixels + 1, 2 * pixels + 1), bool)
+    return np.stack([ndimage.binary_dilation(m, structure=st) for m in fg.astype(bool)])
+
+
+def silhouette_keep(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray,
+                    source_view: np.ndarray, dilate_px: int = 2, max_outside_views: int = 0) -> np.ndarray:
+    """Bool [N]: keep the points inside the dilated silhouettes of all views but their own.
+
+    ``source_view`` [N] is each point's view (-1 for query Gaussians, which are tested against every view);
+    a point may fall outside at most ``max_outside_views`` other views (0: strict visual-hull carving).
+    """
+    grown = dilate_masks(fg, dilate_px)
+    outside = np.zeros(len(points_cam0), np.int64)
+    for k in range(len(grown)):
+        inside = inside_silhouette(points_cam0, cam0_from_cam[k], K_px[k], grown[k])
+        outside += (~inside) & (source_view != k)
+    return outside <= max_outside_views

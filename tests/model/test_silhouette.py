@@ -1,0 +1,71 @@
+"""Silhouette consistency (model/silhouette.py) and silhouette-scored view registration on ray-cast views."""
+
+import numpy as np
+import trimesh
+from polysense.generator import frames
+from polysense.generator.cameras import Camera
+from polysense.generator.geometry_render import raycast_view
+from polysense.model import silhouette as sil
+from polysense.model import view_alignment as va
+
+S = 32
+
+
+def _K(f: float = 1.094 * S) -> np.ndarray:
+    return np.array([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1.0]])
+
+
+def _asymmetric_mesh() -> trimesh.Trimesh:
+    """A box with a long arm on one side and a post on top: no rotational symmetry about the up axis."""
+    parts = [trimesh.creation.box([0.5, 0.35, 0.3]),
+             trimesh.creation.box([0.45, 0.1, 0.1], transform=trimesh.transformations.translation_matrix([0.4, 0.1, -0.05])),
+             trimesh.creation.box([0.1, 0.1, 0.35], transform=trimesh.transformations.translation_matrix([-0.15, -0.1, 0.3]))]
+    return trimesh.util.concatenate(parts)
+
+
+def _view(mesh, azimuth_deg: float, elevation_deg: float = 20.0, radius: float = 1.9):
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    eye = radius * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    cam = Camera(_K(), frames.look_at_world_from_cam_cv(eye, [0, 0, 0]), S, S)
+    g = raycast_view(mesh, cam)
+    fg = np.isfinite(g.depth_z)
+    pts = frames.depth_z_to_points_cam_cv(np.where(fg, g.depth_z, 0.0), cam.K_px)
+    return cam, pts, fg
+
+
+def test_inside_silhouette_matches_reference_twin(rng):
+    fg = rng.random((S, S)) > 0.4
+    T = frames.look_at_world_from_cam_cv([0.3, -0.2, -1.5], [0, 0, 0.2])
+    pts = rng.normal(size=(300, 3)) * [0.6, 0.6, 0.8] + [0, 0, 0.5]
+    np.testing.assert_array_equal(sil.inside_silhouette(pts, T, _K(), fg), sil.inside_silhouette_reference(pts, T, _K(), fg))
+
+
+def test_carving_keeps_the_surface_and_drops_a_floater():
+    mesh = _asymmetric_mesh()
+    views = [_view(mesh, az) for az in (0.0, 70.0, 160.0, 250.0)]
+    cam0_from_world = views[0][0].cam_from_world
+    surf = frames.transform_points(cam0_from_world, mesh.sample(2000, seed=1))
+    floater = frames.transform_points(cam0_from_world, np.array([[0.0, 0.0, 0.6], [0.45, -0.4, 0.0]]))
+    T = np.stack([cam0_from_world @ c.world_from_cam for c, _, _ in views])
+    fg = np.stack([m for _, _, m in views])
+    K = np.stack([_K()] * len(views))
+    keep = sil.silhouette_keep(np.concatenate([surf, floater]), T, K, fg, np.full(len(surf) + 2, -1), dilate_px=1)
+    assert keep[: len(surf)].mean() > 0.99
+    assert not keep[len(surf):].any()
+    # a point may sit outside its own view's silhouette (it is its own pixel): only the others vote
+    assert sil.silhouette_keep(floater[:1], T[:1], K[:1], fg[:1], np.array([0]), dilate_px=0).all()
+
+
+def test_silhouettes_register_a_view_that_shares_little_surface(rng):
+    """View 1 looks from 160 deg away; the reference is view 0's surface plus a coarse completion."""
+    mesh = _asymmetric_mesh()
+    (c0, p0, f0), (c1, p1, f1) = _view(mesh, 0.0), _view(mesh, 160.0, elevation_deg=5.0)
+    T_true = c0.cam_from_world @ c1.world_from_cam
+    completion = frames.transform_points(c0.cam_from_world, mesh.sample(300, seed=2))
+    completion += rng.normal(scale=0.02, size=completion.shape)  # the query Gaussians are not exact
+    pts, fg = np.stack([p0, p1]), np.stack([f0, f1]).astype(float)
+    K = np.stack([_K(), _K()])
+    poses, info = va.align_views(pts, fg, np.repeat(np.eye(4)[None], 2, 0), completion, rng=rng, K_px=K)
+    err = np.degrees(np.arccos(np.clip((np.trace(poses[1][:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
+    assert err < 10, (err, info)
+    assert info[1]["trusted"] and info[1]["silhouette_cost"] < 0.1
