@@ -18,8 +18,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 
 def _write_meshes(folder: Path) -> dict[str, Path]:
     import trimesh

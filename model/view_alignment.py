@@ -140,6 +140,49 @@ def _pattern_search(T: np.ndarray, best: float, objective, pivot: np.ndarray, si
     return best, T
 
 
+def register_view(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, T_init: np.ndarray, cfg: AlignConfig,
+                  rng: np.random.Generator, sil: tuple | None = None) -> dict:
+    """Best ``cam0_from_cam`` of one view: ``src`` [N,3] its own-frame points, ``ref`` [M,3] the reference cloud
+    (view 0 frame), ``ref_visible`` view 0's own visible points (for the centre offset), ``T_init`` the
+    network's pose, ``sil`` = (K_i, K_0, mask_i, mask_0) for the silhouette term or None.
+    Returns {T, method, score, residual, silhouette_cost, network_score, network_residual, trusted}."""
+    ref_centre = ref.mean(0)
+    size = float(np.sqrt(((ref - ref_centre) ** 2).sum(1).mean())) + 1e-9
+    tree = cKDTree(ref)
+    ref_few = ref[rng.choice(len(ref), min(len(ref), 400), replace=False)]
+    few = src[rng.choice(len(src), min(cfg.coarse_points, len(src)), replace=False)]
+
+    def score(T: np.ndarray, r: float) -> tuple[float, float]:
+        cost = silhouette_cost(T, few, ref_few, *sil) if sil is not None else 0.0
+        return r / size + cfg.silhouette_weight * cost, cost
+
+    T_net, r_net = trimmed_icp(src, tree, ref, T_init, cfg)
+    s_net, sil_net = score(T_net, r_net)
+    best = (s_net, T_net, r_net, sil_net, "network pose + ICP")
+    coarse_cfg = dataclasses.replace(cfg, icp_iters=cfg.coarse_iters)
+    # object centres: the completed reference's mean; for view i the same offset behind its visible surface
+    src_centre = (np.array([*src[:, :2].mean(0), np.median(src[:, 2]) + ref_centre[2] - np.median(ref_visible[:, 2])])
+                  if len(ref_visible) else src.mean(0))
+    coarse = [trimmed_icp(few, tree, ref, T0, coarse_cfg) for T0 in orbit_hypotheses(src_centre, ref_centre, cfg)]
+    ranked = sorted(((*score(T0, r0), T0) for T0, r0 in coarse), key=lambda x: x[0])
+    for _, _, T0 in ranked[: cfg.refine_top]:
+        for T, r in (trimmed_icp(src, tree, ref, T0, cfg), (T0, trimmed_residual(src, tree, T0, cfg.trim))):
+            sc, cost = score(T, r)
+            if sc < best[0]:
+                best = (sc, T, r, cost, "orbit search + ICP")
+    if sil is not None:  # local pattern search on the score (small rotations about the object, small shifts)
+        _, T = _pattern_search(best[1], score(best[1], trimmed_residual(few, tree, best[1], cfg.trim))[0],
+                               lambda T: score(T, trimmed_residual(few, tree, T, cfg.trim))[0],
+                               frames.transform_points(best[1], src).mean(0), size)
+        sc, cost = score(T, trimmed_residual(src, tree, T, cfg.trim))
+        if sc < best[0]:
+            best = (sc, T, trimmed_residual(src, tree, T, cfg.trim), cost, best[4] + " + silhouette refinement")
+    sc, T, r, cost, method = best
+    trusted = sil is None or cost <= cfg.max_silhouette_cost
+    return {"T": T, "method": method, "score": sc, "residual": r, "silhouette_cost": cost, "network_score": s_net,
+            "network_residual": r_net, "trusted": bool(trusted)}
+
+
 def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred: np.ndarray, query_points: np.ndarray,
                 cfg: AlignConfig | None = None, rng: np.random.Generator | None = None,
                 K_px: np.ndarray | None = None) -> tuple[np.ndarray, list[dict]]:
@@ -177,43 +220,10 @@ def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred:
             continue
         if len(src) > cfg.max_points:
             src = src[rng.choice(len(src), cfg.max_points, replace=False)]
-        ref_centre = ref.mean(0)
-        size = float(np.sqrt(((ref - ref_centre) ** 2).sum(1).mean())) + 1e-9
-        tree = cKDTree(ref)
-        ref_few = ref[rng.choice(len(ref), min(len(ref), 400), replace=False)]
-
-        def score(T: np.ndarray, r: float) -> tuple[float, float]:
-            sil = silhouette_cost(T, few, ref_few, K_px[i], K_px[0], sil_masks[i], sil_masks[0]) if use_sil else 0.0
-            return r / size + cfg.silhouette_weight * sil, sil
-
-        few = src[rng.choice(len(src), min(cfg.coarse_points, len(src)), replace=False)]
-        T_net, r_net = trimmed_icp(src, tree, ref, np.asarray(cam0_from_cam_pred[i], np.float64), cfg)
-        s_net, sil_net = score(T_net, r_net)
-        best = (s_net, T_net, r_net, sil_net, "network pose + ICP")
-        coarse_cfg = dataclasses.replace(cfg, icp_iters=cfg.coarse_iters)
-        # object centres: the completed reference's mean; for view i the same offset behind its visible surface
-        src_centre = np.array([*src[:, :2].mean(0), np.median(src[:, 2]) + ref_centre[2] - np.median(ref_parts[0][:, 2])]) \
-            if len(ref_parts[0]) else src.mean(0)
-        coarse = [trimmed_icp(few, tree, ref, T0, coarse_cfg) for T0 in orbit_hypotheses(src_centre, ref_centre, cfg)]
-        ranked = sorted(((*score(T0, r0), T0) for T0, r0 in coarse), key=lambda x: x[0])
-        for _, _, T0 in ranked[: cfg.refine_top]:
-            for T, r in (trimmed_icp(src, tree, ref, T0, cfg), (T0, trimmed_residual(src, tree, T0, cfg.trim))):
-                sc, sil = score(T, r)
-                if sc < best[0]:
-                    best = (sc, T, r, sil, "orbit search + ICP")
-        if use_sil:  # local pattern search on the score (small rotations about the object, small shifts)
-            sc, T = _pattern_search(best[1], best[0], lambda T: score(T, trimmed_residual(few, tree, T, cfg.trim))[0],
-                                    frames.transform_points(best[1], src).mean(0), size)
-            if sc < best[0]:
-                r = trimmed_residual(src, tree, T, cfg.trim)
-                sc, sil = score(T, r)
-                if sc < best[0]:
-                    best = (sc, T, r, sil, best[4] + " + silhouette refinement")
-        sc, T, r, sil, method = best
-        trusted = (not use_sil) or sil <= cfg.max_silhouette_cost
-        poses[i] = T
-        info.append({"view": i, "method": method, "score": sc, "residual": r, "silhouette_cost": sil,
-                     "network_score": s_net, "network_residual": r_net, "trusted": bool(trusted)})
-        if trusted:
-            ref = np.concatenate([ref, frames.transform_points(T, src)])  # later views see more surface
+        sil = (K_px[i], K_px[0], sil_masks[i], sil_masks[0]) if use_sil else None
+        rec = register_view(src, ref, ref_parts[0], np.asarray(cam0_from_cam_pred[i], np.float64), cfg, rng, sil)
+        poses[i] = rec.pop("T")
+        info.append({"view": i, **rec})
+        if rec["trusted"]:
+            ref = np.concatenate([ref, frames.transform_points(poses[i], src)])  # later views see more surface
     return poses, info

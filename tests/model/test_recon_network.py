@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 import torch
 from polysense.generator import frames
-from polysense.model.network import (ModelConfig, ReconNet, background_difference, matrix_to_quat_wxyz, pixel_gaussian_set,
-                                       quat_wxyz_to_matrix, with_poses)
+from polysense.model.network import (
+    ModelConfig,
+    ReconNet,
+    background_difference,
+    matrix_to_quat_wxyz,
+    pixel_gaussian_set,
+    quat_wxyz_to_matrix,
+    with_poses,
+)
 from polysense.model.train import preset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
