@@ -106,7 +106,7 @@ class Reconstructor:
     def __init__(self, checkpoint: str | os.PathLike | None = None, device: str | torch.device = "cpu",
                  merge: bool = True, max_gaussians: int | None = None,
                  model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 2.0,
-                 carve_dilate_px: int | None = 2) -> None:
+                 carve_dilate_px: int | None = 2, align_config=None) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -118,6 +118,8 @@ class Reconstructor:
         self.consistency_footprints = consistency_footprints
         """Before merging, drop Gaussians of views >= 1 farther than this many footprints from view 0's and the
         query Gaussians (merge.consistency_filter; 0 disables)."""
+        self.align_config = align_config
+        """Registration settings (polysense.model.view_alignment.AlignConfig; None = its defaults)."""
         self.carve_dilate_px = carve_dilate_px
         """Multi-view silhouette carving before merging (model/silhouette.py): Gaussians that project onto the
         predicted background of another view, its mask grown by this many pixels, are dropped; so are views
@@ -165,7 +167,7 @@ class Reconstructor:
         if self.align_views and len(self.views) > 1:
             t0 = time.perf_counter()
             progress("align_views", 0.0)
-            out, self.alignment_info = _realign_views(out)
+            out, self.alignment_info = _realign_views(out, self.align_config)
             timings["align_views"] = time.perf_counter() - t0
             progress("align_views", 1.0)
 
@@ -249,15 +251,16 @@ class Reconstructor:
         return g, False
 
 
-def _realign_views(out: ReconOutput) -> tuple[ReconOutput, list[dict]]:
+def _realign_views(out: ReconOutput, cfg=None) -> tuple[ReconOutput, list[dict]]:
     """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along)."""
-    from polysense.model.view_alignment import align_views
+    from polysense.model.view_alignment import AlignConfig, align_views
 
     T_pred = out.cam0_from_cam[0].double().cpu().numpy()  # [V, 4, 4]
     own = out.points_own[0].double().cpu().numpy()  # [V, H, W, 3]
-    q_keep = out.query_opacity[0].cpu().numpy() >= 0.3
+    cfg = cfg or AlignConfig()
+    q_keep = out.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
     T_new, info = align_views(own, out.fg_prob[0].cpu().numpy(), T_pred, out.query_means[0].double().cpu().numpy()[q_keep],
-                              K_px=model_intrinsics(out))
+                              cfg=cfg, K_px=model_intrinsics(out))
     return with_poses(out, torch.from_numpy(T_new)[None]), info
 
 

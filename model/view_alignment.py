@@ -48,8 +48,9 @@ class AlignConfig:
     with ``icp_iters`` steps on all ``max_points`` and the better of (placed, refined) is kept."""
     silhouette_dilate_px: int = 1
     """Masks are grown by this many pixels for the silhouette term (pixel quantization, soft borders)."""
-    query_min_opacity: float = 0.3
-    """Query Gaussians at least this opaque join the reference cloud."""
+    query_min_opacity: float = 0.1
+    """Query Gaussians at least this opaque join the reference cloud (the shipped model's query opacities sit
+    around 0.15-0.2, so nearly all of them: they are the only reference for surfaces view 0 does not see)."""
     silhouette_weight: float = 1.0
     """Weight of the silhouette disagreement (a fraction in [0, 1]) against the relative ICP residual."""
     max_silhouette_cost: float = 0.35
