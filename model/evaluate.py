@@ -66,6 +66,9 @@ class EvalConfig:
     """TSDF grid resolution for the mesh output."""
     device: str = "cpu"
     """Torch device for the network."""
+    oracle_poses: bool = False
+    """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
+    bound that separates what the per-view geometry and the fusion can do from pose estimation."""
 
 
 def held_out_objects(root: Path, split: str, max_objects: int = 0) -> list[Path]:
@@ -115,7 +118,9 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
             continue
         ids = [int(i) for i in order[:n]]
         t0 = time.perf_counter()
-        result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids])
+        c0w = frames.invert_rigid(obj.world_from_cam[ids[0]])
+        given = np.stack([c0w @ obj.world_from_cam[i] for i in ids]) if cfg.oracle_poses else None
+        result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given)
         t_rec = time.perf_counter() - t0
         # --- alignment from view 0's per-pixel correspondences, refined by ICP on the merged samples
         v0 = ids[0]

@@ -39,6 +39,7 @@ from polysense.model.network import ModelConfig, ReconNet, ReconOutput, pixel_ga
 ImageInput = str | os.PathLike | np.ndarray | tuple[np.ndarray, np.ndarray | None]
 Progress = Callable[[str, float], None]
 UNMERGED_MIN_OPACITY = 0.02
+_MIN_CARVE_PIXELS = 10
 
 
 @dataclasses.dataclass
@@ -131,18 +132,25 @@ class Reconstructor:
     def model_config(self) -> ModelConfig:
         return self.cfg
 
-    def reconstruct(self, images: Sequence[ImageInput], progress: Progress | None = None) -> Result:
-        """Reconstruct from these images (the first is the reference view); forgets earlier views."""
+    def reconstruct(self, images: Sequence[ImageInput], progress: Progress | None = None,
+                    cam0_from_cam: np.ndarray | None = None) -> Result:
+        """Reconstruct from these images (the first is the reference view); forgets earlier views.
+
+        ``cam0_from_cam`` [V,4,4] (optional): known relative poses (OpenCV, in the prediction's units, roughly
+        the dataset's since the model predicts absolute scale); they replace the network's poses and the
+        registration. The evaluation uses it for its ground-truth-pose upper bound (``--oracle-poses``)."""
         if len(images) == 0:
             raise ValueError("model/reconstruct.py: reconstruct needs at least one image")
         self.views = []
-        return self.add_views(images, progress)
+        return self.add_views(images, progress, cam0_from_cam)
 
-    def add_views(self, images: Sequence[ImageInput], progress: Progress | None = None) -> Result:
+    def add_views(self, images: Sequence[ImageInput], progress: Progress | None = None,
+                  cam0_from_cam: np.ndarray | None = None) -> Result:
         """Add views and return the updated reconstruction (view 0 stays the reference frame).
 
         The network attends jointly over all views, so it reruns on every view so far; merging then runs on
         the new pixel set. (Hook for incremental merging: see polysense.model.merge.IncrementalMerger.)
+        ``cam0_from_cam``: known poses of *all* views so far (see :meth:`reconstruct`).
         """
         progress = progress or (lambda stage, frac: None)
         timings: dict[str, float] = {}
@@ -164,7 +172,13 @@ class Reconstructor:
         timings["network"] = time.perf_counter() - t0
         progress("network", 1.0)
         self.alignment_info = []
-        if self.align_views and len(self.views) > 1:
+        if cam0_from_cam is not None:
+            T = np.asarray(cam0_from_cam, np.float64)
+            if T.shape != (len(self.views), 4, 4):
+                raise ValueError(f"model/reconstruct.py: cam0_from_cam must be [{len(self.views)}, 4, 4], got {T.shape}")
+            out = with_poses(out, torch.from_numpy(T)[None])
+            self.alignment_info = [{"view": i, "method": "given", "trusted": True} for i in range(len(self.views))]
+        elif self.align_views and len(self.views) > 1:
             t0 = time.perf_counter()
             progress("align_views", 0.0)
             out, self.alignment_info = _realign_views(out, self.align_config)
@@ -210,15 +224,18 @@ class Reconstructor:
         return trusted
 
     def _carve(self, g: GaussianSet, out: ReconOutput) -> GaussianSet:
-        """Drop untrusted views' Gaussians, then everything outside a trusted view's (grown) silhouette."""
+        """Drop untrusted views' Gaussians, then everything outside a trusted view's (grown) silhouette (views
+        with an almost empty predicted mask, e.g. a black image, do not vote)."""
         from polysense.model.silhouette import silhouette_keep
 
         v = out.points_own.shape[1]
         trusted = self._trusted(v)
         view = g.view_index.cpu().numpy()
         keep = (view < 0) | trusted[np.clip(view, 0, v - 1)]
-        views = np.flatnonzero(trusted)
-        fg = out.fg_prob[0].float().cpu().numpy()[views] > 0.5
+        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
+        votes = trusted & (fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)  # an empty mask would erase everything
+        views = np.flatnonzero(votes)
+        fg = fg_all[views]
         T = out.cam0_from_cam[0].double().cpu().numpy()[views]
         K = model_intrinsics(out)[views]
         src = np.full(len(view), -2)  # index into `views` (-1: queries, -2: a dropped view)

@@ -72,6 +72,8 @@ def silhouette_keep(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np
     ``source_view`` [N] is each point's view (-1 for query Gaussians, which are tested against every view);
     a point may fall outside at most ``max_outside_views`` other views (0: strict visual-hull carving).
     """
+    if len(fg) == 0:  # no view votes
+        return np.ones(len(points_cam0), bool)
     grown = dilate_masks(fg, dilate_px)
     outside = np.zeros(len(points_cam0), np.int64)
     for k in range(len(grown)):

@@ -80,3 +80,16 @@ def test_no_objects_error(tmp_path):
     (tmp_path / "manifest.jsonl").write_text("")
     with pytest.raises(ValueError, match="evaluate.py"):
         run_eval(EvalConfig(dataset=tmp_path), reconstructor=object())
+
+
+def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
+    """--oracle-poses hands the ground-truth relative poses to the reconstructor: the rotation error vanishes
+    (the registration error also mixes in the untrained model's arbitrary scale, so only its presence is checked)."""
+    torch.manual_seed(0)
+    rec = Reconstructor(model=ReconNet(preset("tiny").model))
+    cfg = EvalConfig(dataset=dataset, out=tmp_path / "ev", view_counts=(2, 4), points=2048, mesh_resolution=32,
+                     oracle_poses=True)
+    recs = run_eval(cfg, reconstructor=rec)["records"]
+    for r in recs:
+        assert r["camera"]["rotation_error_deg_mean"] < 1e-3
+        assert np.isfinite(r["camera"]["registration_error"])
