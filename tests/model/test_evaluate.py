@@ -91,5 +91,5 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
                      oracle_poses=True)
     recs = run_eval(cfg, reconstructor=rec)["records"]
     for r in recs:
-        assert r["camera"]["rotation_error_deg_mean"] < 1e-3
+        assert r["camera"]["rotation_error_deg_mean"] < 0.01  # float32 round trip through the network output
         assert np.isfinite(r["camera"]["registration_error"])
