@@ -107,7 +107,7 @@ class Reconstructor:
     def __init__(self, checkpoint: str | os.PathLike | None = None, device: str | torch.device = "cpu",
                  merge: bool = True, max_gaussians: int | None = None,
                  model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 2.0,
-                 carve_dilate_px: int | None = 2, align_config=None) -> None:
+                 carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -118,13 +118,18 @@ class Reconstructor:
         """Re-estimate views 1..V-1's poses by registering their own-frame points (model/view_alignment.py)."""
         self.consistency_footprints = consistency_footprints
         """Before merging, drop Gaussians of views >= 1 farther than this many footprints from view 0's and the
-        query Gaussians (merge.consistency_filter; 0 disables)."""
+        query Gaussians (merge.consistency_filter; 0 disables). Applies to registered (estimated) poses only:
+        with given poses the silhouette carving does this job better (measured, docs/model_training.md)."""
         self.align_config = align_config
         """Registration settings (polysense.model.view_alignment.AlignConfig; None = its defaults)."""
         self.carve_dilate_px = carve_dilate_px
         """Multi-view silhouette carving before merging (model/silhouette.py): Gaussians that project onto the
         predicted background of another view, its mask grown by this many pixels, are dropped; so are views
-        that registration could not place (``trusted`` False). None disables both."""
+        that registration could not place (``trusted`` False). None disables both. Runs with given poses
+        (``reconstruct(..., cam0_from_cam=...)``) and, if ``carve_estimated_poses``, with registered ones: with
+        the shipped model's registered poses it lowered the F-score (misregistered views carve away true
+        surface), with ground-truth poses it raised F@0.05 from 0.62 to 0.70 at 8 views (data/eval)."""
+        self.carve_estimated_poses = carve_estimated_poses
         self.alignment_info: list[dict] = []
         self.views: list[PreparedView] = []
 
@@ -190,10 +195,17 @@ class Reconstructor:
             pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
         timings["pixel_set"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        carved = self._carve(pixel_set, out) if len(self.views) > 1 and self.carve_dilate_px is not None else pixel_set
+        given = cam0_from_cam is not None
+        trusted = self._trusted(len(self.views))
+        usable = pixel_set
+        if not trusted.all():  # views registration could not place add nothing to the merged set
+            vi = pixel_set.view_index
+            usable = pixel_set.index((vi < 0) | torch.from_numpy(trusted)[vi.clamp_min(0)])
+        carving = len(self.views) > 1 and self.carve_dilate_px is not None and (given or self.carve_estimated_poses)
+        carved = self._carve(usable, out) if carving else usable
         timings["carve"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        gaussians, merged = self._merge(carved, progress)
+        gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints)
         timings["merge"] = time.perf_counter() - t0
 
         S = self.cfg.image_size
@@ -218,9 +230,8 @@ class Reconstructor:
 
     def _trusted(self, v: int) -> np.ndarray:
         trusted = np.ones(v, bool)
-        if self.carve_dilate_px is not None:
-            for rec in self.alignment_info:
-                trusted[rec["view"]] = rec.get("trusted", True)
+        for rec in self.alignment_info:
+            trusted[rec["view"]] = rec.get("trusted", True)
         return trusted
 
     def _carve(self, g: GaussianSet, out: ReconOutput) -> GaussianSet:
@@ -245,7 +256,7 @@ class Reconstructor:
         keep &= silhouette_keep(g.means.double().cpu().numpy(), T, K, fg, src, dilate_px=int(self.carve_dilate_px))
         return g.index(torch.from_numpy(keep))
 
-    def _merge(self, pixel_set: GaussianSet, progress: Progress) -> tuple[GaussianSet, bool]:
+    def _merge(self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float) -> tuple[GaussianSet, bool]:
         progress("merge", 0.0)
         try:
             from polysense.model.merge import MergeConfig, apply_budget, merge_gaussians
@@ -254,7 +265,7 @@ class Reconstructor:
         if self.merge and merge_gaussians is not None:
             from polysense.model.merge import consistency_filter
 
-            consistent = consistency_filter(pixel_set, self.consistency_footprints) if self.consistency_footprints > 0 else pixel_set
+            consistent = consistency_filter(pixel_set, consistency_footprints) if consistency_footprints > 0 else pixel_set
             g = merge_gaussians(consistent, MergeConfig(max_count=self.max_gaussians))
             progress("merge", 1.0)
             return g, True
