@@ -7,6 +7,13 @@ composite RGBA over the fixed grey background, pad to a square with that grey, b
 ``image_size``. Extra sensor channels of a multi-sensor checkpoint are zero (no sensor data at inference).
 Predicted intrinsics are mapped back to each original image's pixel grid (undoing the resize and padding).
 
+Stages of :meth:`Reconstructor.add_views`: network (own-frame geometry per view, poses, queries) -> poses
+of views 1..N-1 by test-time registration (model/view_alignment.py; skipped when ``cam0_from_cam`` is
+given) -> views registration could not place are left out of merging and the mesh -> with given poses,
+silhouette carving (model/silhouette.py); with registered poses, the cross-view consistency filter
+(merge.consistency_filter) -> merging (model/merge.py). ``report.json`` lists each view's registration
+(method, score, silhouette cost, trusted) and the views left out.
+
 Outputs of :func:`reconstruct_files`: ``gaussians.ply`` (standard 3DGS layout), ``cameras.json`` (dataset
 convention; the world is the first input camera's OpenCV frame), ``mesh.glb`` / ``mesh.ply`` (vertex
 colours, when ``polysense.model.mesh_extract`` is importable), ``report.json`` (timings per stage, counts,
