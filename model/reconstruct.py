@@ -270,10 +270,12 @@ class Reconstructor:
         except ImportError:
             merge_gaussians = None
         if self.merge and merge_gaussians is not None:
-            from polysense.model.merge import consistency_filter
+            from polysense.model.merge import consistency_filter, prune_gaussians
 
-            consistent = consistency_filter(pixel_set, consistency_footprints) if consistency_footprints > 0 else pixel_set
-            g = merge_gaussians(consistent, MergeConfig(max_count=self.max_gaussians))
+            mcfg = MergeConfig(max_count=self.max_gaussians)
+            pruned = prune_gaussians(pixel_set, mcfg)  # transparent background pixels first: the filter's kd-tree is the cost
+            consistent = consistency_filter(pruned, consistency_footprints) if consistency_footprints > 0 else pruned
+            g = merge_gaussians(consistent, mcfg)
             progress("merge", 1.0)
             return g, True
         g = pixel_set.index(pixel_set.opacities >= UNMERGED_MIN_OPACITY)
