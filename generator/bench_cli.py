@@ -11,6 +11,7 @@ BENCHES = {
     "lidar": "polysense.generator.bench_lidar",
     "model": "polysense.model.bench_model",
     "merge": "polysense.model.bench_merge",
+    "counts": "polysense.model.bench_counts",
     "addon": "polysense.addon.bench_addon",
 }
 

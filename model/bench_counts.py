@@ -70,7 +70,7 @@ def write_report(result: dict, out_md: Path) -> None:
     rows = result["rows"]
     cases = list(next(iter(rows.values())).keys())
     lines = ["# Gaussian counts of the shipped model: simple vs detailed object", "",
-             f"Regenerate with `python -m polysense.model.bench_counts` (Cycles renders at {result['resolution']}², "
+             f"Regenerate with `polysense bench counts` (or `python -m polysense.model.bench_counts`) (Cycles renders at {result['resolution']}², "
              f"checkpoint {result['checkpoint']}). Merged = what `polysense reconstruct` writes; pixel-aligned = "
              "one Gaussian per pixel per view before carving and merging.", "",
              "| input | " + " | ".join(f"{n} merged" for n in rows) + " | " + " | ".join(f"{n} pixel-aligned" for n in rows) + " |",
