@@ -66,6 +66,14 @@ class EvalConfig:
     """TSDF grid resolution for the mesh output."""
     device: str = "cpu"
     """Torch device for the network."""
+    consistency_footprints: float = 2.0
+    """Reconstructor option: the cross-view consistency filter with registered poses (0 disables)."""
+    carve_dilate_px: int | None = 2
+    """Reconstructor option: silhouette carving mask growth in pixels (None disables carving)."""
+    carve_estimated_poses: bool = False
+    """Reconstructor option: carve with registered poses too (by default only with given poses)."""
+    max_silhouette_cost: float = 0.35
+    """Registration option: views whose silhouette disagreement exceeds this are left out."""
     oracle_poses: bool = False
     """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
     bound that separates what the per-view geometry and the fusion can do from pose estimation."""
@@ -331,7 +339,13 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
     objs = held_out_objects(Path(cfg.dataset), cfg.split, cfg.max_objects)
     if not objs:
         raise ValueError(f"evaluate.py: {cfg.dataset}: no finished objects in split {cfg.split!r}")
-    rec = reconstructor or Reconstructor(cfg.checkpoint, device=cfg.device)
+    if reconstructor is None:
+        from polysense.model.view_alignment import AlignConfig
+
+        reconstructor = Reconstructor(cfg.checkpoint, device=cfg.device, consistency_footprints=cfg.consistency_footprints,
+                                      carve_dilate_px=cfg.carve_dilate_px, carve_estimated_poses=cfg.carve_estimated_poses,
+                                      align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost))
+    rec = reconstructor
     records = []
     for d in objs:
         records.extend(evaluate_object(rec, d, tuple(cfg.view_counts), cfg))
