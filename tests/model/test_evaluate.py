@@ -93,3 +93,16 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
     for r in recs:
         assert r["camera"]["rotation_error_deg_mean"] < 0.01  # float32 round trip through the network output
         assert np.isfinite(r["camera"]["registration_error"])
+
+
+def test_diagnose_views_table(dataset, tmp_path):
+    from polysense.model import diagnose_views as D
+
+    torch.manual_seed(0)
+    path = ckpt.save_model(tmp_path / "m.safetensors", ReconNet(preset("tiny").model))
+    rows = D.view_rows(str(path), dataset, views=2)
+    assert len(rows) == 4 and {r["view"] for r in rows} == {0, 1}  # 2 objects x 2 views
+    for r in rows:
+        assert 0 <= r["fg_iou"] <= 1 and 0 <= r["threshold_iou"] <= 1 and r["depth_err"] >= 0
+    table = D.summary_table(rows)
+    assert "| view 0 | 2 |" in table and "| views 1.. | 2 |" in table
