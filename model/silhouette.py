@@ -27,10 +27,8 @@ def project_to_pixels(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: 
     """Integer pixel (col, row) [N] and z [N] of points [N,3] in one view (cam0_from_cam [4,4], K [3,3])."""
     p = frames.transform_points(frames.invert_rigid(cam0_from_cam), points_cam0)
     z = p[:, 2]
-    safe = np.where(z > 1e-9, z, 1.0)
-    u = K_px[0, 0] * p[:, 0] / safe + K_px[0, 2]
-    v = K_px[1, 1] * p[:, 1] / safe + K_px[1, 2]
-    return np.floor(u).astype(np.int64), np.floor(v).astype(np.int64), z
+    uv = frames.project_points_cv(np.where((z > 1e-9)[:, None], p, [0.0, 0.0, 1.0]), K_px)  # behind: any pixel, z says
+    return np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64), z
 
 
 def inside_silhouette(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:

@@ -80,18 +80,12 @@ def trimmed_icp(src: np.ndarray, tree: cKDTree, ref: np.ndarray, init: np.ndarra
     """Refine ``init`` (ref_from_src 4x4) by trimmed point-to-point ICP; returns (transform, residual)."""
     T = init.copy()
     keep = max(3, int(cfg.trim * len(src)))
-    if cfg.icp_iters <= 0:
-        return T, trimmed_residual(src, tree, T, cfg.trim)
-    residual = np.inf
     for _ in range(cfg.icp_iters):
         moved = frames.transform_points(T, src)
         d, idx = tree.query(moved)
         order = np.argpartition(d, keep - 1)[:keep]
-        residual = float(d[order].mean())
         T = kabsch(src[order], ref[idx[order]])
-    d, _ = tree.query(frames.transform_points(T, src))
-    residual = float(np.sort(d)[:keep].mean())
-    return T, residual
+    return T, trimmed_residual(src, tree, T, cfg.trim)
 
 
 def orbit_hypotheses(src_centre: np.ndarray, ref_centre: np.ndarray, cfg: AlignConfig) -> list[np.ndarray]:
