@@ -71,7 +71,7 @@ def save_model(path: str | os.PathLike, model: torch.nn.Module, meta: dict | Non
 
 #: Config fields added after checkpoints were first written, and what their absence means (the older
 #: architecture), so an older checkpoint keeps loading as what it is.
-_ABSENT_MEANS = {"detail_channels": (), "background_cue": False}
+_ABSENT_MEANS = {"detail_channels": (), "background_cue": False, "surfel_thickness": 0.0}
 
 
 def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:

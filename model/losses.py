@@ -18,7 +18,7 @@ Terms (weights in :class:`LossConfig`):
   distance to the GT surface, so stray queries fade out;
 * ``colour``: L1 of pixel colours on foreground and of query colours against the nearest coloured GT pixel
   point of *all* the object's views (weighted by the opacity target);
-* ``scale``: log-L1 of pixel Gaussian sigma to 0.7 x the GT pixel footprint (depth / focal px);
+* ``scale``: log-L1 of the pixel Gaussians' in-plane sigmas to 0.7 x the GT pixel footprint (depth / focal px);
 * ``pixel_opacity``: BCE of the pixel opacity against GT coverage.
 """
 
@@ -157,7 +157,7 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     depth_own = _gt_own_depth(batch)  # [B, V, H, W]
     foot = depth_own / (batch["focal_frac"] * W).view(b, v, 1, 1)
     target_sigma = (0.7 * foot).clamp_min(1e-4)
-    log_err = (torch.log(out.pixel_scales) - torch.log(target_sigma)[..., None]).abs().mean(-1)
+    log_err = (torch.log(out.pixel_scales[..., :2]) - torch.log(target_sigma)[..., None]).abs().mean(-1)  # in-plane sigmas (a surfel's third is derived)
     terms["scale"] = (log_err * validf).sum() / n_valid
 
     total = sum(getattr(cfg, k) * terms[k] for k in

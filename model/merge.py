@@ -70,6 +70,15 @@ class MergeConfig:
     planarity_tol: float = 0.5
     """A group is planar when the standard deviation along its thinnest axis <= this x its members' mean
     footprint: flatter than what one pixel can resolve, whatever the cell size."""
+    coherent_planarity_tol: float = 2.0
+    """Noise-aware planarity: a group whose members' normals agree (see ``normal_coherence_deg``) is planar
+    when its thinnest-axis standard deviation <= this x the mean footprint. The network's depth on a flat face
+    scatters by about a footprint while its normals there stay parallel; on curved or detailed surface the
+    normals turn, so this looser test does not apply there. Set it <= ``planarity_tol`` to disable."""
+    normal_coherence_deg: float = 15.0
+    """Normals agree when the RMS sine of their angles to the group's mean (unoriented) normal axis is at most
+    sin(this): 1 - the largest eigenvalue of the confidence-weighted mean of n n^T <= sin^2(this). A
+    Gaussian's normal is its thinnest axis (a pixel surfel's predicted normal, model/network.py)."""
     color_tol: float = 0.06
     """A group's colours agree when their RMS standard deviation (RGB in [0, 1]) <= this."""
     min_opacity: float = 0.02
@@ -129,12 +138,16 @@ def base_levels(footprint: Tensor, cfg: MergeConfig) -> Tensor:
     return lvl.clamp(med - cfg.level_span, med + cfg.level_span)
 
 
-def normal_bins(g: GaussianSet) -> Tensor:
-    """[N] int64 in {0, 1, 2}: the coordinate axis closest to each Gaussian's thinnest axis (its unoriented normal)."""
+def thin_axes(g: GaussianSet) -> Tensor:
+    """[N, 3] each Gaussian's thinnest axis (its unoriented normal), unit."""
     rot = quat_wxyz_to_matrix(g.quats_wxyz)  # [N, 3, 3]
     thin = torch.argmin(g.scales.abs(), dim=-1)
-    normal = torch.gather(rot, 2, thin[:, None, None].expand(-1, 3, 1)).squeeze(-1)  # column of the thin axis
-    return torch.argmax(normal.abs(), dim=-1)
+    return torch.gather(rot, 2, thin[:, None, None].expand(-1, 3, 1)).squeeze(-1)  # column of the thin axis
+
+
+def normal_bins(g: GaussianSet) -> Tensor:
+    """[N] int64 in {0, 1, 2}: the coordinate axis closest to each Gaussian's thinnest axis (its unoriented normal)."""
+    return torch.argmax(thin_axes(g).abs(), dim=-1)
 
 
 def apply_budget(g: GaussianSet, max_count: int | None) -> GaussianSet:
@@ -183,11 +196,14 @@ def _group_labels(
     lvl0: Tensor,
     nbin: Tensor,
     cfg: MergeConfig,
+    normals64: Tensor,
 ) -> Tensor:
     """[N] int64 label of the fused group each Gaussian ends in (step 3 of the module docstring)."""
     n = means64.shape[0]
     labels = torch.full((n,), -1, dtype=torch.long)
     second = cov64 + means64[:, :, None] * means64[:, None, :]  # [N,3,3] E[x x^T] per Gaussian
+    nn = normals64[:, :, None] * normals64[:, None, :]  # [N,3,3] n n^T (sign-free)
+    max_sin2 = math.sin(math.radians(cfg.normal_coherence_deg)) ** 2
     d = cfg.max_coarsen_levels
     next_label = 0
     base = torch.unique(lvl0).tolist()
@@ -210,7 +226,9 @@ def _group_labels(
         c_sq = _scatter_sum(w[:, None] * colors64[idx] ** 2, inv, n_groups) / W[:, None]
         c_var = (c_sq - c_mean**2).clamp_min(0.0).mean(-1)
         fp_mean = _scatter_sum(w * fp64[idx], inv, n_groups) / W
-        ok = (thin_var <= (cfg.planarity_tol * fp_mean) ** 2) & (c_var <= cfg.color_tol**2)
+        spread = 1.0 - torch.linalg.eigvalsh(_scatter_sum(w[:, None, None] * nn[idx], inv, n_groups) / W[:, None, None])[:, -1]
+        tol = torch.where(spread <= max_sin2, max(cfg.planarity_tol, cfg.coherent_planarity_tol), cfg.planarity_tol)
+        ok = (thin_var <= (tol * fp_mean) ** 2) & (c_var <= cfg.color_tol**2)
         forced = lvl0[idx] == level
         take_ok = ok[inv]
         take_forced = forced & ~take_ok
@@ -308,6 +326,7 @@ def _merge_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
             lvl0,
             normal_bins(g),
             cfg,
+            thin_axes(g).double(),
         )
         g = _fuse_groups(g, labels, fp)
     if passthrough is not None and len(passthrough) > 0:
@@ -347,7 +366,9 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
         med = sorted(lvl0)[(n - 1) // 2]  # torch.median: the lower middle value
         lvl0 = [min(max(lv, med - cfg.level_span), med + cfg.level_span) for lv in lvl0]
         rots = frames.quat_wxyz_to_matrix(g.quats_wxyz.double().numpy())
-        nbins = [int(np.argmax(np.abs(rots[i][:, int(np.argmin(np.abs(scales[i])))]))) for i in range(n)]
+        normals = [rots[i][:, int(np.argmin(np.abs(scales[i])))] for i in range(n)]
+        nbins = [int(np.argmax(np.abs(normals[i]))) for i in range(n)]
+        max_sin2 = math.sin(math.radians(cfg.normal_coherence_deg)) ** 2
         group_of: dict[int, tuple] = {}
         d = cfg.max_coarsen_levels
         for level in range(max(lvl0) + d, min(lvl0) - 1, -1):
@@ -367,7 +388,10 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
                 c_sq = sum(w_all[i] * colors[i] ** 2 for i in members) / W
                 c_var = float(np.mean(np.maximum(c_sq - c_mean**2, 0.0)))
                 fp_mean = sum(w_all[i] * fps[i] for i in members) / W
-                ok = thin_var <= (cfg.planarity_tol * fp_mean) ** 2 and c_var <= cfg.color_tol**2
+                nn = sum(w_all[i] * np.outer(normals[i], normals[i]) for i in members) / W
+                coherent = 1.0 - np.linalg.eigvalsh(nn)[-1] <= max_sin2
+                tol = max(cfg.planarity_tol, cfg.coherent_planarity_tol) if coherent else cfg.planarity_tol
+                ok = thin_var <= (tol * fp_mean) ** 2 and c_var <= cfg.color_tol**2
                 for i in members:
                     if ok:
                         group_of[i] = (level, key, "ok")

@@ -87,6 +87,14 @@ class ModelConfig:
     decoder starts from the transformer's patch features and adds image-resolution skips, so boundaries,
     foreground and depth relief are not limited to what one linear unpatchify of an 8x8-pixel token can
     draw. Empty: no branch (the dense head sees the image only through two 3x3 convolutions)."""
+    surfel_thickness: float = 0.1
+    """Pixel Gaussians are surfels: their rotation comes from the predicted (supervised) normal, the normal
+    being the Gaussian's z axis, and their sigma along it is this x the smaller in-plane sigma. 0: rotations
+    from the quaternion head and three predicted sigmas, as checkpoints before this option had. Nothing
+    supervises the quaternion head, and the scale loss pulls all three sigmas to ~0.7 pixel footprints, so
+    those Gaussians came out as isotropic blobs with a random thin axis: the merge's planarity test
+    (model/merge.py) could never pass on them, and their axes were no normals (49 deg error against 28 deg
+    for the normal head)."""
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch:
@@ -331,7 +339,12 @@ class ReconNet(nn.Module):
         normals_own = F.normalize(raw[..., 4:7] + torch.tensor([0.0, 0.0, -1.0], device=images.device), dim=-1)
         fg_logit = raw[..., 7]
         pixel_scales = cfg.pixel_max_scale * torch.sigmoid(raw[..., 8:11] - 1.0)
-        quats_own = F.normalize(raw[..., 11:15] + torch.tensor([1.0, 0, 0, 0], device=images.device), dim=-1)
+        if cfg.surfel_thickness > 0:
+            quats_own = surfel_quats_wxyz(normals_own)
+            thin = cfg.surfel_thickness * pixel_scales[..., :2].amin(-1, keepdim=True)
+            pixel_scales = torch.cat([pixel_scales[..., :2], thin], -1)
+        else:
+            quats_own = F.normalize(raw[..., 11:15] + torch.tensor([1.0, 0, 0, 0], device=images.device), dim=-1)
         points, normals, pixel_quats = compose_cam0(points_own, normals_own, quats_own, cam0_from_cam)
         pixel_opacity = torch.sigmoid(raw[..., 15] + 2.0)
         rgb_in = x_in[:, :3].permute(0, 2, 3, 1).reshape(b, v, H, W, 3).clamp(0.01, 0.99)
@@ -370,13 +383,37 @@ def quat_mul_wxyz(a: Tensor, b: Tensor) -> Tensor:
 
 
 def matrix_to_quat_wxyz(R: Tensor) -> Tensor:
-    """Unit quaternions [..., 4] (w >= 0) of rotation matrices [..., 3, 3] (Shepperd's method, branch-free)."""
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    w = 0.5 * torch.sqrt((1 + m00 + m11 + m22).clamp_min(1e-12))
-    x = 0.5 * torch.sqrt((1 + m00 - m11 - m22).clamp_min(1e-12)) * torch.sign(R[..., 2, 1] - R[..., 1, 2])
-    y = 0.5 * torch.sqrt((1 - m00 + m11 - m22).clamp_min(1e-12)) * torch.sign(R[..., 0, 2] - R[..., 2, 0])
-    z = 0.5 * torch.sqrt((1 - m00 - m11 + m22).clamp_min(1e-12)) * torch.sign(R[..., 1, 0] - R[..., 0, 1])
-    return F.normalize(torch.stack([w, x, y, z], -1), dim=-1)
+    """Unit quaternions [..., 4] (w >= 0) of rotation matrices [..., 3, 3] (Shepperd's method: each of the four
+    formulas divides by the largest of 1 + tr, 1 + 2 R_ii - tr, and the best-conditioned one is kept, so half
+    turns, where w = 0, come out right too)."""
+    m00, m01, m02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    m10, m11, m12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    m20, m21, m22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    d = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    r = 0.5 * torch.sqrt(d.clamp_min(1e-12))  # the component each formula solves for first
+    f = 0.25 / r
+    cand = torch.stack([
+        torch.stack([r[..., 0], (m21 - m12) * f[..., 0], (m02 - m20) * f[..., 0], (m10 - m01) * f[..., 0]], -1),
+        torch.stack([(m21 - m12) * f[..., 1], r[..., 1], (m01 + m10) * f[..., 1], (m02 + m20) * f[..., 1]], -1),
+        torch.stack([(m02 - m20) * f[..., 2], (m01 + m10) * f[..., 2], r[..., 2], (m12 + m21) * f[..., 2]], -1),
+        torch.stack([(m10 - m01) * f[..., 3], (m02 + m20) * f[..., 3], (m12 + m21) * f[..., 3], r[..., 3]], -1),
+    ], -2)  # [..., 4 formulas, 4]
+    best = d.argmax(-1)[..., None, None].expand(*d.shape[:-1], 1, 4)
+    q = torch.gather(cand, -2, best).squeeze(-2)
+    q = torch.where(q[..., :1] < 0, -q, q)
+    return F.normalize(q, dim=-1)
+
+
+def surfel_quats_wxyz(normals: Tensor) -> Tensor:
+    """Unit quaternions [..., 4] of rotations whose z axis is ``normals`` [..., 3] (unit): a half turn about x
+    (z -> -z), then the shortest arc from -z to the normal, (1 - n_z, n_y, -n_x, 0) normalized. Pixel normals
+    face the camera (about -z), far from the arc's one singular direction (+z: the identity is used there).
+    Quaternions directly, since a matrix -> quaternion conversion loses the sign near half turns."""
+    nx, ny, nz = normals.unbind(-1)
+    arc = F.normalize(torch.stack([1.0 - nz, ny, -nx, torch.zeros_like(nz)], -1), dim=-1)
+    flip = torch.tensor([0.0, 1.0, 0.0, 0.0], device=normals.device, dtype=normals.dtype).expand_as(arc)
+    ident = torch.tensor([1.0, 0.0, 0.0, 0.0], device=normals.device, dtype=normals.dtype).expand_as(arc)
+    return torch.where((1.0 - nz)[..., None] < 1e-6, ident, quat_mul_wxyz(arc, flip))
 
 
 def compose_cam0(points_own: Tensor, normals_own: Tensor, quats_own_wxyz: Tensor,

@@ -93,6 +93,22 @@ def test_cube_fewer_than_detailed_shape(scenes):
     assert len(merge_gaussians(cube_px)) < 0.6 * len(merge_gaussians(bumpy_px))
 
 
+def test_noisy_flat_faces_coarsen_where_normals_agree(scenes):
+    """Depth noise of about a footprint (what the network's flat faces show) defeats the strict planarity
+    test; parallel normals let such a face coarsen anyway, while the bumpy sphere, whose normals turn,
+    gains much less from it; and the noisy cube still ends clearly below the noisy bumpy sphere."""
+    rng = np.random.default_rng(2)
+    noisy = {n: B.pixel_gaussians_from_views(scenes[n][1], [0], depth_noise_rel=0.012, rng=rng) for n in ("cube", "bumpy")}
+    strict = MergeConfig(coherent_planarity_tol=0.0)
+    gain = {n: len(merge_gaussians(g, strict)) / len(merge_gaussians(g)) for n, g in noisy.items()}
+    assert gain["cube"] > 1.5, gain  # measured 1.76 (cube) and 1.01 (bumpy)
+    assert gain["bumpy"] < 0.6 * gain["cube"], gain
+    assert len(merge_gaussians(noisy["cube"])) < 0.6 * len(merge_gaussians(noisy["bumpy"]))
+    # and it keeps the geometry: F@0.05 of the merged noisy cube within 0.02 of its unmerged Gaussians
+    gt = scenes["cube"][2]
+    assert _fscore(merge_gaussians(noisy["cube"]), gt, 0.05) >= _fscore(noisy["cube"], gt, 0.05) - 0.02
+
+
 def test_merged_gaussians_are_valid(scenes):
     g = B.pixel_gaussians_from_views(scenes["bumpy"][1], [0, 1, 2])
     m = merge_gaussians(g)
@@ -136,13 +152,16 @@ def test_fusion_moment_matches_two_gaussians():
         MergeConfig(),
         MergeConfig(max_coarsen_levels=0, cell_footprints=1.0),
         MergeConfig(split_by_normal=True, color_tol=0.02),
+        MergeConfig(coherent_planarity_tol=3.0, normal_coherence_deg=25.0),
     ],
 )
 def test_fast_matches_reference_twin(scenes, cfg):
     _, views, _, queries = scenes["cube"]
     K, wfc = B.orbit_cameras(3, 32)
     v = B.raycast_views(scenes["bumpy"][0], K, wfc, 32)
-    g = GaussianSet.cat([B.pixel_gaussians_from_views(v), queries.index(torch.arange(0, 1500, 10))])
+    noisy = B.pixel_gaussians_from_views(B.raycast_views(scenes["cube"][0], K, wfc, 32), depth_noise_rel=0.01,
+                                         rng=np.random.default_rng(4))  # where the noise-aware planarity decides
+    g = GaussianSet.cat([B.pixel_gaussians_from_views(v), noisy, queries.index(torch.arange(0, 1500, 10))])
     fast, ref = merge_gaussians(g, cfg), merge_gaussians_reference(g, cfg)
     assert len(fast) == len(ref)
     np.testing.assert_allclose(_sorted_rows(fast), _sorted_rows(ref), rtol=1e-4, atol=1e-6)

@@ -78,3 +78,16 @@ def test_optimizer_round_trip(tmp_path):
     for idx, st in s1["state"].items():
         for k, v in st.items():
             assert torch.equal(torch.as_tensor(v), torch.as_tensor(s2["state"][idx][k])), (idx, k)
+
+
+def test_config_without_later_fields_loads_as_the_older_architecture(tmp_path):
+    """A checkpoint written before surfels keeps loading as what it was (learned Gaussian rotations)."""
+    import json
+
+    path = ckpt.save_model(tmp_path / "m.safetensors", _model())
+    cfgp = ckpt.config_path(path)
+    data = json.loads(cfgp.read_text())
+    data["model_config"].pop("surfel_thickness")
+    cfgp.write_text(json.dumps(data))
+    cfg, _ = ckpt.load_model_config(path)
+    assert cfg.surfel_thickness == 0.0

@@ -13,6 +13,7 @@ from polysense.model.network import (
     matrix_to_quat_wxyz,
     pixel_gaussian_set,
     quat_wxyz_to_matrix,
+    surfel_quats_wxyz,
     with_poses,
 )
 from polysense.model.train import preset
@@ -99,6 +100,12 @@ def test_matrix_to_quat_inverts_quat_to_matrix(rng):
     q *= np.sign(q[:, :1])  # w >= 0 representative
     R = quat_wxyz_to_matrix(torch.from_numpy(q))
     np.testing.assert_allclose(matrix_to_quat_wxyz(R).numpy(), q, atol=1e-6)
+    # half turns (w = 0: views on opposite sides of an orbit), where a branch-free formula loses the signs
+    axes = rng.normal(size=(20, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    half = np.concatenate([np.zeros((20, 1)), axes], 1)
+    Rh = quat_wxyz_to_matrix(torch.from_numpy(half))
+    torch.testing.assert_close(quat_wxyz_to_matrix(matrix_to_quat_wxyz(Rh)), Rh, atol=1e-6, rtol=0)
 
 
 def test_view0_frame_outputs_are_the_own_frame_ones_moved_by_the_pose(rng):
@@ -132,3 +139,34 @@ def test_background_difference_is_zero_on_the_border_colour():
     mask = torch.ones(16, 16, dtype=torch.bool)
     mask[5:9, 6:12] = False
     assert float(d[mask].max()) == 0.0
+
+
+def test_pixel_gaussians_are_surfels_on_the_predicted_normal(rng):
+    """surfel_thickness > 0: each pixel Gaussian's z axis is the predicted normal and its sigma along it is
+    the thickness x the smaller in-plane sigma; 0 gives the quaternion head's rotations back."""
+    import dataclasses
+
+    m = tiny_model()
+    s = m.cfg.image_size
+    x = torch.rand(1, 2, 3, s, s)
+    with torch.no_grad():
+        out = m(x)
+    R = quat_wxyz_to_matrix(out.pixel_quats_wxyz.reshape(-1, 4))
+    torch.testing.assert_close(R[:, :, 2], out.normals_cam0.reshape(-1, 3), atol=1e-5, rtol=0)
+    sc = out.pixel_scales.reshape(-1, 3)
+    torch.testing.assert_close(sc[:, 2], m.cfg.surfel_thickness * sc[:, :2].amin(-1))
+    assert bool((sc[:, 2] < sc[:, :2].amin(-1)).all())
+    torch.manual_seed(0)
+    m0 = ReconNet(dataclasses.replace(m.cfg, surfel_thickness=0.0)).eval()
+    m0.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        out0 = m0(x)
+    torch.testing.assert_close(out0.points_cam0, out.points_cam0)  # geometry is untouched
+    assert not torch.allclose(out0.pixel_quats_own_wxyz, out.pixel_quats_own_wxyz)
+    # the helper on random normals: a proper rotation with the normal as third column
+    n = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((500, 3))).float(), dim=-1)
+    n[0], n[1], n[2] = torch.tensor([0.0, 0.0, -1.0]), torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])  # facing the camera, away, sideways
+    Rn = quat_wxyz_to_matrix(surfel_quats_wxyz(n))
+    torch.testing.assert_close(Rn[:, :, 2], n, atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(Rn), torch.ones(500), atol=1e-5, rtol=0)
+
