@@ -44,7 +44,8 @@ def _generate(mesh: Path, out: Path, resolution: int, views: int) -> Path:
 
 
 def run(checkpoint: str | None, resolution: int, views: int = 8) -> dict:
-    from polysense.generator import dataset_format
+    import numpy as np
+    from polysense.generator import dataset_format, frames
     from polysense.model.reconstruct import Reconstructor
 
     rec = Reconstructor(checkpoint)
@@ -53,13 +54,16 @@ def run(checkpoint: str | None, resolution: int, views: int = 8) -> dict:
         tmp = Path(tmp)
         for name, mesh in _write_meshes(tmp / "meshes").items():
             obj = _generate(mesh, tmp / f"ds_{name}", resolution, views)
-            _, files = dataset_format.read_cameras(obj)
+            cams, files = dataset_format.read_cameras(obj)
             imgs = [obj / f["rgb"] for f in files]
             cases = {"1 view": imgs[:1], "same image twice": [imgs[0], imgs[0]], "2 views": imgs[:2],
                      "4 views": imgs[:4], f"{views} views": imgs[:views]}
             out = {}
+            c0w = frames.invert_rigid(cams[0].world_from_cam)
+            gt = np.stack([c0w @ c.world_from_cam for c in cams[:views]])
+            cases[f"{views} views, ground-truth poses"] = imgs[:views]
             for case, paths in cases.items():
-                r = rec.reconstruct(paths)
+                r = rec.reconstruct(paths, cam0_from_cam=gt if "ground-truth" in case else None)
                 out[case] = {"merged": len(r.gaussians), "pixel_aligned": int((r.pixel_gaussians.view_index >= 0).sum()),
                              "views_left_out": int((~r.view_trusted).sum())}
             rows[name] = out
@@ -72,7 +76,8 @@ def write_report(result: dict, out_md: Path) -> None:
     lines = ["# Gaussian counts of the shipped model: simple vs detailed object", "",
              f"Regenerate with `polysense bench counts` (or `python -m polysense.model.bench_counts`) (Cycles renders at {result['resolution']}², "
              f"checkpoint {result['checkpoint']}). Merged = what `polysense reconstruct` writes; pixel-aligned = "
-             "one Gaussian per pixel per view before carving and merging.", "",
+             "one Gaussian per pixel per view before carving and merging. The last row gives the reconstructor the "
+             "ground-truth relative poses instead of registering the views (silhouette carving, no consistency filter).", "",
              "| input | " + " | ".join(f"{n} merged" for n in rows) + " | " + " | ".join(f"{n} pixel-aligned" for n in rows) + " |",
              "|---|" + "---:|" * (2 * len(rows))]
     for c in cases:
@@ -81,8 +86,8 @@ def write_report(result: dict, out_md: Path) -> None:
     lines.append("")
     for n in rows:
         one, twice = rows[n]["1 view"]["merged"], rows[n]["same image twice"]["merged"]
-        last = rows[n][cases[-1]]["merged"]
-        lines.append(f"- {n}: same image twice / once = {twice / max(one, 1):.3f}; {cases[-1]} / 1 view = {last / max(one, 1):.2f}")
+        more = "; ".join(f"{c} / 1 view = {rows[n][c]['merged'] / max(one, 1):.2f}" for c in cases if c.split()[0].isdigit() and c != "1 view")
+        lines.append(f"- {n}: same image twice / once = {twice / max(one, 1):.3f}; {more}")
     if "cube" in rows and "detailed" in rows:
         ratio = [rows["cube"][c]["merged"] / max(rows["detailed"][c]["merged"], 1) for c in cases]
         lines.append(f"- cube / detailed merged count per input: {', '.join(f'{x:.2f}' for x in ratio)}")

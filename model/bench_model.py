@@ -76,6 +76,35 @@ def bench_inference(rec: Reconstructor, views: list[int], size: int, repeats: in
     return rows
 
 
+def bench_add_views(model: ReconNet, n_views: int, size: int, tmp: Path) -> list[dict]:
+    """Seconds of each ``add_views`` call (one new view, up to ``n_views``) for the joint reconstructor (the
+    network reruns every view so far) and the ``incremental`` one (only the new view): Result only, no files."""
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    paths = []
+    for i in range(n_views):
+        p = tmp / f"add_{i:02d}.png"
+        Image.fromarray(_blob_image(rng, size), "RGBA").save(p)
+        paths.append(p)
+    times = {}
+    for name, incremental in (("joint", False), ("incremental", True)):
+        rec = Reconstructor(model=model, incremental=incremental)
+        rec.reconstruct(paths[:1])  # warm-up
+        rec.reconstruct(paths[:1])
+        ts = []
+        for p in paths[1:]:
+            t0 = time.perf_counter()
+            rec.add_views([p])
+            ts.append(time.perf_counter() - t0)
+        times[name] = ts
+    rows = [{"views_after": k + 2, "joint_s": times["joint"][k], "incremental_s": times["incremental"][k]}
+            for k in range(n_views - 1)]
+    for r in rows:
+        print(json.dumps(r))
+    return rows
+
+
 def bench_training(data: str, steps: int, tmp: Path) -> dict:
     from polysense.model.train import preset, train
 
@@ -87,7 +116,7 @@ def bench_training(data: str, steps: int, tmp: Path) -> dict:
             "data_wait_fraction": s["data_wait_fraction"], "wall_s": time.perf_counter() - t0}
 
 
-def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict) -> None:
+def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict, add_rows: list[dict] | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fmt = lambda x: "–" if x is None else (f"{x:.3f}" if isinstance(x, float) else str(x))  # noqa: E731
     lines = [
@@ -107,6 +136,12 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         a, b = rows[0], rows[-1]
         lines += ["", f"Growth from {a['views']} to {b['views']} views: network x{b['network'] / a['network']:.2f}, "
                       f"wall x{b['wall_s'] / a['wall_s']:.2f} (views x{b['views'] / a['views']:.0f})."]
+    if add_rows:
+        lines += ["", "## Adding one view at a time (`add_views`)", "",
+                  "Seconds per call that adds one view (network, registration, merge; no files). Joint: the network "
+                  "attends over all views, so every call reruns them all. `incremental=True`: only the new view.", "",
+                  "| views after the call | joint s | incremental s |", "|---|---|---|"]
+        lines += [f"| {r['views_after']} | {r['joint_s']:.3f} | {r['incremental_s']:.3f} |" for r in add_rows]
     if train_row:
         lines += ["", "## Training throughput (`cpu` preset)", "",
                   "| steps | batch | samples/s | data-wait fraction | wall s |", "|---|---|---|---|---|",
@@ -160,10 +195,11 @@ def main(argv: list[str] | None = None) -> int:
             "input_size": args.input_size, "repeats": args.repeats, "data": args.data}
     with tempfile.TemporaryDirectory() as td:
         rows = bench_inference(rec, sorted(args.views), args.input_size, args.repeats, Path(td))
+        add_rows = bench_add_views(rec.model, max(args.views), args.input_size, Path(td)) if max(args.views) > 1 else None
         train_row = bench_training(args.data, args.train_steps, Path(td)) if args.data else None
     if train_row:
         print(json.dumps(train_row))
-    write_report(Path(args.out), rows, train_row, meta)
+    write_report(Path(args.out), rows, train_row, meta, add_rows)
     print(f"wrote {Path(args.out).with_suffix('.md')}")
     return 0
 

@@ -74,6 +74,8 @@ class EvalConfig:
     """Reconstructor option: carve with registered poses too (by default only with given poses)."""
     max_silhouette_cost: float = 0.35
     """Registration option: views whose silhouette disagreement exceeds this are left out."""
+    incremental: bool = False
+    """Reconstructor option: views run through the network one at a time (constant cost per added view)."""
     oracle_poses: bool = False
     """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
     bound that separates what the per-view geometry and the fusion can do from pose estimation."""
@@ -344,7 +346,7 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
 
         reconstructor = Reconstructor(cfg.checkpoint, device=cfg.device, consistency_footprints=cfg.consistency_footprints,
                                       carve_dilate_px=cfg.carve_dilate_px, carve_estimated_poses=cfg.carve_estimated_poses,
-                                      align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost))
+                                      incremental=cfg.incremental, align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost))
     rec = reconstructor
     records = []
     for d in objs:

@@ -426,6 +426,32 @@ def compose_cam0(points_own: Tensor, normals_own: Tensor, quats_own_wxyz: Tensor
     return points, normals, quat_mul_wxyz(q, quats_own_wxyz)
 
 
+_PER_VIEW_FIELDS = ("points_own", "normals_own", "pixel_quats_own_wxyz", "confidence", "fg_logit", "pixel_scales",
+                    "pixel_opacity", "pixel_rgb", "focal_frac")
+
+
+def concat_views(parts: list[ReconOutput]) -> ReconOutput:
+    """One output over the views of several outputs of batch 1 (each its own reference frame): per-view
+    fields are concatenated along the view axis, the query Gaussians are the first part's, and every pose
+    is the identity (compose them with :func:`with_poses`)."""
+    first = parts[0]
+    fields = {f: torch.cat([getattr(p, f) for p in parts], 1) for f in _PER_VIEW_FIELDS}
+    v = fields["points_own"].shape[1]
+    eye = torch.eye(4, dtype=first.points_own.dtype, device=first.points_own.device).expand(1, v, 4, 4).clone()
+    return dataclasses.replace(first, **fields, points_cam0=fields["points_own"], normals_cam0=torch.cat([p.normals_own for p in parts], 1),
+                               pixel_quats_wxyz=fields["pixel_quats_own_wxyz"], cam0_from_cam=eye)
+
+
+def forward_views_separately(model: ReconNet, images: Tensor) -> ReconOutput:
+    """Run ``images`` [1, V, C, H, W] as V single-view inputs (one batch of V items) and join them with
+    :func:`concat_views`: each view's geometry in its own frame, the query Gaussians from view 0 alone."""
+    if images.ndim != 5 or images.shape[0] != 1:
+        raise ValueError(f"model/network.py: forward_views_separately expects [1, V, C, H, W], got {tuple(images.shape)}")
+    out = model(images[0][:, None])  # [V, 1, ...]
+    parts = [ReconOutput(**{f.name: getattr(out, f.name)[i:i + 1] for f in dataclasses.fields(out)}) for i in range(images.shape[1])]
+    return concat_views(parts)
+
+
 def with_poses(out: ReconOutput, cam0_from_cam: Tensor) -> ReconOutput:
     """``out`` with other view poses [B, V, 4, 4]: the view-0-frame pixel outputs are recomposed from the
     own-frame ones (the query Gaussians live in view 0's frame and stay)."""

@@ -41,7 +41,15 @@ from polysense.model import checkpoint as ckpt
 from polysense.model.data import FIXED_BACKGROUND_RGB, resize_area
 from polysense.model.gaussians import GaussianSet
 from polysense.model.image_io import composite_on_background, load_image
-from polysense.model.network import ModelConfig, ReconNet, ReconOutput, pixel_gaussian_set, with_poses
+from polysense.model.network import (
+    ModelConfig,
+    ReconNet,
+    ReconOutput,
+    concat_views,
+    forward_views_separately,
+    pixel_gaussian_set,
+    with_poses,
+)
 
 ImageInput = str | os.PathLike | np.ndarray | tuple[np.ndarray, np.ndarray | None]
 Progress = Callable[[str, float], None]
@@ -114,7 +122,8 @@ class Reconstructor:
     def __init__(self, checkpoint: str | os.PathLike | None = None, device: str | torch.device = "cpu",
                  merge: bool = True, max_gaussians: int | None = None,
                  model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 2.0,
-                 carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False) -> None:
+                 carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False,
+                 incremental: bool = False) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -138,6 +147,16 @@ class Reconstructor:
         surface), with ground-truth poses it raised F@0.05 at 8 views from 0.615 (no carving) to 0.704 (data/eval,
         docs/fusion_sweep.sh)."""
         self.carve_estimated_poses = carve_estimated_poses
+        self.incremental = incremental
+        """Views run through the network one at a time (each a single-view input; view 0's pass gives the
+        query Gaussians), so :meth:`add_views` costs only the new views: network, registration of the new
+        views against view 0, the queries and the views placed so far, the consistency filter, and an
+        :class:`~polysense.model.merge.IncrementalMerger` update. The joint default lets views attend to each
+        other: measured +0.01 F@0.05 at 4-8 views on data/eval (docs/model_training.md), at the cost of
+        rerunning every view on each call. Registered poses only (``cam0_from_cam`` needs the joint path)."""
+        self._own: ReconOutput | None = None  # incremental state: own-frame outputs of all views so far
+        self._poses: np.ndarray | None = None
+        self._merger = None
         self.alignment_info: list[dict] = []
         self.views: list[PreparedView] = []
 
@@ -155,6 +174,7 @@ class Reconstructor:
         if len(images) == 0:
             raise ValueError("model/reconstruct.py: reconstruct needs at least one image")
         self.views = []
+        self._own = self._poses = self._merger = None
         return self.add_views(images, progress, cam0_from_cam)
 
     def add_views(self, images: Sequence[ImageInput], progress: Progress | None = None,
@@ -174,14 +194,16 @@ class Reconstructor:
             self.views.append(prepare_view(img, self.cfg.image_size, start + i))
             progress("load_images", (i + 1) / len(images))
         timings["load_images"] = time.perf_counter() - t0
+        if self.incremental:
+            if cam0_from_cam is not None:
+                raise ValueError("model/reconstruct.py: incremental=True registers the views; give known poses "
+                                 "to a Reconstructor with incremental=False")
+            return self._add_incremental(start, progress, timings)
 
         t0 = time.perf_counter()
         progress("network", 0.0)
-        x = torch.from_numpy(np.stack([v.image for v in self.views])).permute(0, 3, 1, 2)[None]  # [1, V, 3, S, S]
-        if self.cfg.in_channels > 3:
-            x = torch.cat([x, torch.zeros(1, x.shape[1], self.cfg.in_channels - 3, *x.shape[3:])], 2)
         with torch.inference_mode():
-            out = self.model(x.to(self.device))
+            out = self.model(self._network_input(self.views))
         timings["network"] = time.perf_counter() - t0
         progress("network", 1.0)
         self.alignment_info = []
@@ -216,6 +238,71 @@ class Reconstructor:
         gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints)
         timings["merge"] = time.perf_counter() - t0
 
+        return self._result(out, gaussians, pixel_set, merged, timings)
+
+    def _network_input(self, views: list[PreparedView]) -> torch.Tensor:
+        x = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2)[None]  # [1, V, 3, S, S]
+        if self.cfg.in_channels > 3:
+            x = torch.cat([x, torch.zeros(1, x.shape[1], self.cfg.in_channels - 3, *x.shape[3:])], 2)
+        return x.to(self.device)
+
+    def _add_incremental(self, start: int, progress: Progress, timings: dict[str, float]) -> Result:
+        """:meth:`add_views` with ``incremental``: only views ``start ..`` go through the network and the
+        registration; their Gaussians are filtered against view 0 + queries and folded into the merged set."""
+        from polysense.model.merge import IncrementalMerger, MergeConfig, consistency_filter, prune_gaussians
+        from polysense.model.view_alignment import AlignConfig, align_views
+
+        t0 = time.perf_counter()
+        progress("network", 0.0)
+        with torch.inference_mode():
+            new = forward_views_separately(self.model, self._network_input(self.views[start:]))
+        own = new if self._own is None else concat_views([self._own, new])
+        self._own = own
+        timings["network"] = time.perf_counter() - t0
+        progress("network", 1.0)
+        v = len(self.views)
+        t0 = time.perf_counter()
+        cfg = self.align_config or AlignConfig()
+        prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
+        if v > 1 and self.align_views:
+            q_keep = own.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
+            T, info = align_views(own.points_own[0].double().cpu().numpy(), own.fg_prob[0].cpu().numpy(),
+                                  np.repeat(np.eye(4)[None], v, 0), own.query_means[0].double().cpu().numpy()[q_keep],
+                                  cfg=cfg, K_px=model_intrinsics(own), start=max(start, 1), fixed_poses=prev,
+                                  fixed_trusted=self._trusted(v) if self.alignment_info else None, view_seed=0)
+        else:
+            T, info = np.repeat(np.eye(4)[None], v, 0), [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
+        self._poses = T
+        old = {rec["view"]: rec for rec in self.alignment_info}
+        self.alignment_info = [old[r["view"]] if r.get("method") == "fixed" and r["view"] in old else r for r in info]
+        out = with_poses(own, torch.from_numpy(T)[None])
+        timings["align_views"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
+        timings["pixel_set"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        progress("merge", 0.0)
+        mcfg = MergeConfig(max_count=self.max_gaussians)
+        vi = pixel_set.view_index
+        trusted = torch.from_numpy(self._trusted(v))
+        is_new = (vi >= start) | ((vi < 0) & (start == 0))  # queries arrive with view 0
+        fresh = prune_gaussians(pixel_set.index(is_new & ((vi < 0) | trusted[vi.clamp_min(0)])), mcfg)
+        if start > 0 and self.consistency_footprints > 0:  # against view 0 + queries, as in the joint path
+            ref = prune_gaussians(pixel_set.index(vi <= 0), mcfg)
+            both = consistency_filter(GaussianSet.cat([ref, fresh]), self.consistency_footprints)
+            fresh = both.index(both.view_index >= start)
+        elif self.consistency_footprints > 0:
+            fresh = consistency_filter(fresh, self.consistency_footprints)
+        if self._merger is None:
+            self._merger = IncrementalMerger(mcfg)
+        gaussians = self._merger.add(fresh) if self.merge else fresh
+        timings["merge"] = time.perf_counter() - t0
+        progress("merge", 1.0)
+        return self._result(out, gaussians, pixel_set, self.merge, timings)
+
+    def _result(self, out: ReconOutput, gaussians: GaussianSet, pixel_set: GaussianSet, merged: bool,
+                timings: dict[str, float]) -> Result:
         S = self.cfg.image_size
         cam0_from_cam = out.cam0_from_cam[0].double().cpu().numpy()
         K_model = model_intrinsics(out)

@@ -180,7 +180,8 @@ def register_view(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, T_i
 
 def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred: np.ndarray, query_points: np.ndarray,
                 cfg: AlignConfig | None = None, rng: np.random.Generator | None = None,
-                K_px: np.ndarray | None = None) -> tuple[np.ndarray, list[dict]]:
+                K_px: np.ndarray | None = None, start: int = 1, fixed_poses: np.ndarray | None = None,
+                fixed_trusted: np.ndarray | None = None, view_seed: int | None = None) -> tuple[np.ndarray, list[dict]]:
     """New ``cam0_from_cam`` [V,4,4] for every view (view 0 stays the identity).
 
     points_own: [V,H,W,3] each view's predicted points in its own OpenCV camera frame; fg_prob: [V,H,W];
@@ -188,6 +189,12 @@ def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred:
     frame; K_px: [V,3,3] intrinsics at the point maps' pixel grid (None: no silhouette term). Returns the
     poses and per-view diagnostics (score, residual and silhouette cost of the network pose and of the
     chosen one, ``trusted``).
+
+    Incremental use: views ``1 .. start-1`` keep ``fixed_poses`` (registered before) and, where
+    ``fixed_trusted``, join the reference as they did then; only views ``start ..`` are registered (their info
+    rows are returned; the fixed views get ``{"view": i, "method": "fixed"}``). ``view_seed``: view i draws its
+    subsample from ``default_rng([view_seed, i])`` instead of the shared ``rng``, so registering views one
+    call at a time gives the same poses as registering them in one call.
     """
     cfg = cfg or AlignConfig()
     rng = rng or np.random.default_rng(0)
@@ -208,15 +215,25 @@ def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred:
 
         sil_masks = dilate_masks(fg, cfg.silhouette_dilate_px)
     for i in range(1, v):
+        rng_i = rng if view_seed is None else np.random.default_rng([view_seed, i])
         src = points_own[i][fg[i]].astype(np.float64)
+        if i < start:  # registered in an earlier call
+            poses[i] = fixed_poses[i]
+            trusted = bool(fixed_trusted[i]) and len(src) >= 10
+            info.append({"view": i, "method": "fixed", "trusted": trusted})
+            if trusted:
+                if len(src) > cfg.max_points:
+                    src = src[rng_i.choice(len(src), cfg.max_points, replace=False)]
+                ref = np.concatenate([ref, frames.transform_points(poses[i], src)])
+            continue
         if len(src) < 10:
             poses[i] = cam0_from_cam_pred[i]
             info.append({"view": i, "method": "network (no foreground)", "trusted": False})
             continue
         if len(src) > cfg.max_points:
-            src = src[rng.choice(len(src), cfg.max_points, replace=False)]
+            src = src[rng_i.choice(len(src), cfg.max_points, replace=False)]
         sil = (K_px[i], K_px[0], sil_masks[i], sil_masks[0]) if use_sil else None
-        rec = register_view(src, ref, ref_parts[0], np.asarray(cam0_from_cam_pred[i], np.float64), cfg, rng, sil)
+        rec = register_view(src, ref, ref_parts[0], np.asarray(cam0_from_cam_pred[i], np.float64), cfg, rng_i, sil)
         poses[i] = rec.pop("T")
         info.append({"view": i, **rec})
         if rec["trusted"]:

@@ -138,3 +138,46 @@ def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
     assert [a["view"] for a in report["alignment"]] == [0, 1, 2]
     assert all(0 <= v < 3 for v in report["views_left_out"])
     assert {"carve", "merge", "align_views", "network"} <= set(report["timings_s"])
+
+
+def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
+    """incremental=True: each add_views call runs the network on the new views only; adding 3 views one by
+    one gives the same poses as giving them at once (per-view seeded registration) and a merged set within the
+    IncrementalMerger tolerance (count within 10 %, mean-to-mean Chamfer below the median footprint)."""
+    from scipy.spatial import cKDTree
+
+    root, path = setup
+    imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
+    model, _ = ckpt.load_model(path)
+    with torch.no_grad():  # untrained: make every pixel foreground so there is geometry to register and merge
+        model.pixel_out.bias[7] = 3.0
+    seen = []
+    model.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape[0] * args[0].shape[1]))
+    inc = Reconstructor(model=model, incremental=True)
+    inc.reconstruct(imgs[:1])
+    for img in imgs[1:]:
+        res_inc = inc.add_views([img])
+    assert seen == [1, 1, 1]  # one image per call, never the earlier ones again
+    once = Reconstructor(model=model, incremental=True)
+    res_all = once.reconstruct(imgs)
+    np.testing.assert_allclose(res_inc.cam0_from_cam, res_all.cam0_from_cam, atol=1e-6)
+    assert [r["trusted"] for r in inc.alignment_info] == [r["trusted"] for r in once.alignment_info]
+    assert [r["view"] for r in inc.alignment_info] == [0, 1, 2]
+    a, b = res_inc.gaussians, res_all.gaussians
+    assert abs(len(a) - len(b)) <= 0.1 * len(b)
+    fp = float(res_all.pixel_gaussians.footprint[res_all.pixel_gaussians.footprint > 0].median())
+    d_ab = cKDTree(b.means.double().numpy()).query(a.means.double().numpy())[0].mean()
+    d_ba = cKDTree(a.means.double().numpy()).query(b.means.double().numpy())[0].mean()
+    assert 0.5 * (d_ab + d_ba) < fp
+    with pytest.raises(ValueError, match="incremental"):
+        inc.add_views([imgs[0]], cam0_from_cam=np.repeat(np.eye(4)[None], 4, 0))
+
+
+def test_bench_add_views_times_both_modes(setup, tmp_path):
+    from polysense.model.bench_model import bench_add_views
+
+    _, path = setup
+    model, _ = ckpt.load_model(path)
+    rows = bench_add_views(model, 3, 32, tmp_path)
+    assert [r["views_after"] for r in rows] == [2, 3]
+    assert all(r["joint_s"] > 0 and r["incremental_s"] > 0 for r in rows)
