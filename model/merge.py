@@ -481,9 +481,13 @@ def consistency_filter(g: GaussianSet, footprints: float = 2.0, ref_min_opacity:
     ref = (g.view_index <= 0) & (g.opacities >= ref_min_opacity)
     if int(ref.sum()) == 0:
         return g
-    dist, _ = cKDTree(g.means[ref].double().cpu().numpy()).query(g.means.double().cpu().numpy())
-    tol = footprints * g.footprint.clamp_min(1e-6).double().cpu()
-    keep = (g.view_index.cpu() <= 0) | (torch.from_numpy(dist) < tol)
+    cand = (g.view_index > 0).cpu()
+    keep = ~cand
+    if bool(cand.any()):  # only views >= 1 are tested; the search stops at the largest tolerance
+        tol = (footprints * g.footprint.clamp_min(1e-6).double().cpu())[cand].numpy()
+        tree = cKDTree(g.means[ref].double().cpu().numpy(), balanced_tree=False, compact_nodes=False)
+        dist, _ = tree.query(g.means.double().cpu()[cand].numpy(), distance_upper_bound=float(tol.max()))
+        keep[cand] = torch.from_numpy(dist < tol)
     return g.index(keep.to(g.means.device))
 
 
