@@ -12,8 +12,8 @@ the RGB files, and scored with the protocol of :mod:`polysense.model.metrics`:
   between the merged Gaussians' samples and the GT mesh samples;
 * Chamfer / precision / recall / F@{0.01, 0.02, 0.05} x object size for three outputs: merged Gaussians
   (``result.gaussians``), pixel-aligned Gaussians (``result.pixel_gaussians``: every pixel + query Gaussian,
-  pruned at opacity 0.02 as the unmerged PLY is) and the TSDF mesh of the predicted depth
-  (:func:`polysense.model.mesh_extract.extract_mesh`);
+  pruned at opacity 0.02 as the unmerged PLY is) and the TSDF mesh of the predicted depth completed by virtual
+  views of the merged Gaussians (:func:`polysense.model.mesh_extract.extract_mesh`, as ``reconstruct`` writes it);
 * normal error: merged Gaussians' normals vs nearest GT normals (unoriented) and per-pixel predicted
   normals vs GT normal maps (oriented, GT foreground pixels);
 * depth AbsRel / delta<1.25 per view after median scaling; camera rotation / translation errors;
@@ -161,6 +161,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
                 result.fg_prob[t],
                 result.colors_rgb[t],
                 MeshConfig(resolution=cfg.mesh_resolution),
+                completion=result.gaussians,
             )
         except ValueError as exc:  # e.g. no predicted foreground: score the mesh as missing, keep going
             pred_mesh, rec_out["mesh_error"] = None, str(exc)

@@ -11,7 +11,11 @@ Frame: everything here is in the first view's OpenCV camera frame (the model's w
   when some view saw through it (it projects onto a background pixel, or lies more than the truncation in
   front of the observed depth), *inside* when no view did and it is not in an observed band, so the
   closed zero level set of the padded volume is extracted and its largest component kept.
-* :func:`extract_mesh` -- the one-call version over V views (grid sized from the foreground points' bounds).
+* :func:`extract_mesh` -- the one-call version over V views (grid sized from the foreground points' bounds);
+  with ``completion`` Gaussians (the merged prediction, query Gaussians included) it also fuses depth images of
+  them rendered from virtual views around the object (:func:`completion_cameras`,
+  :mod:`polysense.model.point_splat`), so the unseen sides get a surface: on data/eval mesh F@0.05 from one
+  view rose from 0.42 to 0.52 (9 objects; precision 0.82 -> 0.58, recall 0.29 -> 0.49).
 * :func:`extract_mesh_from_gaussians` -- a field max_i opacity_i exp(-1/2 d^T (Sigma_i + (voxel/2)^2 I)^-1 d)
   on a grid (a max, not a sum, so it does not depend on how many Gaussians overlap: merged and pixel-aligned
   sets give the same shell), iso-surface at ``gaussian_iso`` x the median opacity; covers query Gaussians
@@ -53,6 +57,15 @@ class MeshConfig:
     the field at the +-sqrt(3) sigma edge of a Gaussian's in-plane box, so fused tiles join without holes."""
     gaussian_max_radius_voxels: int = 12
     """A Gaussian's field is evaluated up to 2.5 sigma, at most this many voxels from its centre."""
+    completion_azimuths: int = 6
+    """Virtual views of the ``completion`` Gaussians fused after the real views (``extract_mesh``): this many
+    azimuth steps about view 0's up axis through the object (the input view's own direction left out), plus
+    ``completion_elevations_deg`` from behind. 0 disables them."""
+    completion_elevations_deg: tuple[float, ...] = (-45.0, 45.0)
+    completion_weight: float = 1.0
+    """TSDF weight of a virtual view (a real view weighs 1; 0.25 and 0.5 measured no better on data/eval)."""
+    completion_min_opacity: float = 0.1
+    """Completion Gaussians below this opacity are not rendered."""
 
 
 def _require_skimage():
@@ -146,9 +159,13 @@ class TSDFVolume:
         cam0_from_cam: np.ndarray,
         foreground_prob: np.ndarray,
         colors_rgb: np.ndarray | None = None,
+        weight: float = 1.0,
+        carve: bool = True,
     ) -> None:
         """Fuse one view: depth_z [H,W] (z in its own camera frame, nan/inf = none), K_px [3,3],
-        cam0_from_cam [4,4] (OpenCV), foreground_prob [H,W], colors_rgb [H,W,3] in [0, 1] or None."""
+        cam0_from_cam [4,4] (OpenCV), foreground_prob [H,W], colors_rgb [H,W,3] in [0, 1] or None; ``weight``
+        of its observations; ``carve`` False: its background and free space do not mark voxels as seen empty
+        (a virtual view rendered from a prediction sees no true background)."""
         depth_z = np.asarray(depth_z, np.float32)
         h, w = depth_z.shape
         if np.asarray(foreground_prob).shape != (h, w):
@@ -171,19 +188,20 @@ class TSDFVolume:
         fg = (np.asarray(foreground_prob)[r, c] >= self.cfg.fg_threshold) & np.isfinite(d) & (d > 0)
         sdf = np.where(fg, d - z[vox], np.inf)  # > 0 in front of the surface
         carve_flat = self.carved.reshape(-1)
-        carve_flat[vox[(~fg) | (sdf > self.trunc)]] = True
+        if carve:
+            carve_flat[vox[(~fg) | (sdf > self.trunc)]] = True
         upd = fg & (sdf >= -self.trunc)
         vu = vox[upd]
         tsdf_new = np.clip(sdf[upd] / self.trunc, -1.0, 1.0)
         t_flat, w_flat, c_flat = self.tsdf.reshape(-1), self.weight.reshape(-1), self.color.reshape(-1, 3)
         w_old = w_flat[vu]
-        t_flat[vu] = (t_flat[vu] * w_old + tsdf_new) / (w_old + 1.0)
+        t_flat[vu] = (t_flat[vu] * w_old + weight * tsdf_new) / (w_old + weight)
         if colors_rgb is not None:
             near = np.abs(sdf[upd]) < self.trunc
             vc = vu[near]
             rgb = np.asarray(colors_rgb, np.float32)[r[upd][near], c[upd][near]]
-            c_flat[vc] = (c_flat[vc] * w_old[near, None] + rgb) / (w_old[near, None] + 1.0)
-        w_flat[vu] = w_old + 1.0
+            c_flat[vc] = (c_flat[vc] * w_old[near, None] + weight * rgb) / (w_old[near, None] + weight)
+        w_flat[vu] = w_old + weight
         self.num_views += 1
 
     def extract(self, watertight: bool | None = None):
@@ -233,6 +251,30 @@ def _check_views(depth_z, K_px, cam0_from_cam, foreground_prob, colors_rgb) -> N
         raise ValueError(f"mesh_extract.py: colors_rgb must be [V,H,W,3], got shape {np.shape(colors_rgb)}")
 
 
+def completion_cameras(centre_cam0: np.ndarray, cfg: MeshConfig) -> np.ndarray:
+    """cam0_from_cam [K,4,4] of the virtual views: view 0's camera centre (the origin) turned about the axis
+    through ``centre_cam0`` along view 0's up (-Y) by ``k * 360 / completion_azimuths`` degrees (k >= 1), and
+    turned from the far side up/down by ``completion_elevations_deg``; all look at the centre."""
+    from scipy.spatial.transform import Rotation
+
+    c = np.asarray(centre_cam0, np.float64)
+    up = np.array([0.0, -1.0, 0.0])
+    offset = -c  # centre -> view 0's camera
+    out = []
+    n = cfg.completion_azimuths
+    for k in range(1, n):
+        eye = c + Rotation.from_rotvec(up * 2 * np.pi * k / n).apply(offset)
+        out.append(frames.look_at_world_from_cam_cv(eye, c, up))
+    if n:
+        back = Rotation.from_rotvec(up * np.pi).apply(offset)
+        side = np.cross(back, up)
+        side /= np.linalg.norm(side) + 1e-12
+        for e in cfg.completion_elevations_deg:
+            eye = c + Rotation.from_rotvec(side * np.radians(e)).apply(back)
+            out.append(frames.look_at_world_from_cam_cv(eye, c, up))
+    return np.asarray(out).reshape(-1, 4, 4)
+
+
 def extract_mesh(
     depth_z: np.ndarray,
     K_px: np.ndarray,
@@ -240,21 +282,40 @@ def extract_mesh(
     foreground_prob: np.ndarray,
     colors_rgb: np.ndarray | None,
     cfg: MeshConfig | None = None,
+    completion=None,
 ):
     """TSDF-fuse V views and extract a coloured mesh (first-view OpenCV frame).
 
     depth_z [V,H,W] float (z in each view's camera frame; nan/inf = no surface), K_px [V,3,3],
     cam0_from_cam [V,4,4] (view 0 = identity), foreground_prob [V,H,W], colors_rgb [V,H,W,3] or None.
+    ``completion``: a GaussianSet (first-view frame, e.g. the merged prediction with its query Gaussians);
+    its discs (:mod:`polysense.model.point_splat`) are rendered from the virtual views of
+    :func:`completion_cameras` and fused with ``cfg.completion_weight`` after the real views, so sides no
+    input view saw get a surface too. None: the real views only.
     """
     cfg = cfg or MeshConfig()
     _check_views(depth_z, K_px, cam0_from_cam, foreground_prob, colors_rgb)
-    vol = TSDFVolume.from_points(
-        foreground_points_cam0(depth_z, K_px, cam0_from_cam, foreground_prob, cfg.fg_threshold), cfg
-    )
+    pts = foreground_points_cam0(depth_z, K_px, cam0_from_cam, foreground_prob, cfg.fg_threshold)
+    comp = None
+    if completion is not None and cfg.completion_azimuths > 0 and len(completion) > 0:
+        keep = completion.opacities.detach().cpu().numpy() >= cfg.completion_min_opacity
+        if keep.any():
+            comp = (completion.means.detach().double().cpu().numpy()[keep],
+                    completion.scales.detach().abs().amax(-1).double().cpu().numpy()[keep],
+                    completion.colors_rgb.detach().double().cpu().numpy()[keep])
+            pts = np.concatenate([pts, comp[0]])
+    vol = TSDFVolume.from_points(pts, cfg)
     for i in range(len(depth_z)):
         vol.integrate(
             depth_z[i], K_px[i], cam0_from_cam[i], foreground_prob[i], None if colors_rgb is None else colors_rgb[i]
         )
+    if comp is not None:
+        from polysense.model.point_splat import splat_depth
+
+        h, w = np.shape(depth_z)[1:]
+        for T in completion_cameras(comp[0].mean(0), cfg):
+            d, col = splat_depth(frames.transform_points(frames.invert_rigid(T), comp[0]), comp[1], comp[2], K_px[0], w, h)
+            vol.integrate(d, K_px[0], T, np.isfinite(d).astype(np.float32), col, weight=cfg.completion_weight, carve=False)
     return vol.extract()
 
 

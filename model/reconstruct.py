@@ -461,7 +461,7 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
             try:
                 t = result.view_trusted
                 mesh = extract_mesh(result.depth_z[t], result.K_model_px[t], result.cam0_from_cam[t], result.fg_prob[t],
-                                    result.colors_rgb[t], MeshConfig(watertight=watertight_mesh))
+                                    result.colors_rgb[t], MeshConfig(watertight=watertight_mesh), completion=result.gaussians)
             except ValueError as exc:  # e.g. no foreground predicted: the Gaussians are still written
                 report_extra["mesh_error"] = f"mesh extraction failed: {exc}"
             else:

@@ -113,3 +113,17 @@ def test_bad_input_errors():
         extract_mesh(np.ones((2, 8, 8)), np.eye(3)[None], np.eye(4)[None].repeat(2, 0), np.ones((2, 8, 8)), None)
     with pytest.raises(ValueError, match="mesh_extract.py"):
         extract_mesh(np.full((1, 8, 8), np.inf), np.eye(3)[None], np.eye(4)[None], np.ones((1, 8, 8)), None)
+
+
+def test_completion_gaussians_give_the_unseen_side_a_surface(scene):
+    """One real view sees the front; Gaussians on the whole surface (as the merged prediction with its query
+    Gaussians is) rendered from the virtual views add the back: recall rises, the mesh stays on the surface."""
+    mesh, v, gt = scene
+    one = [v.depth_z[:1], v.K_px[:1], v.cam0_from_cam[:1], v.foreground[:1], v.colors_rgb[:1]]
+    front = _scores(extract_mesh(*one, MeshConfig(resolution=48)), gt)
+    g = merge_gaussians(B.pixel_gaussians_from_views(v))  # the whole surface, first-view frame
+    both = _scores(extract_mesh(*one, MeshConfig(resolution=48), completion=g), gt)
+    assert both["recall@0.05"] > front["recall@0.05"] + 0.25, (front, both)
+    assert both["precision@0.05"] > 0.9 and both["fscore@0.05"] > front["fscore@0.05"] + 0.15
+    none = _scores(extract_mesh(*one, MeshConfig(resolution=48, completion_azimuths=0), completion=g), gt)
+    assert none["recall@0.05"] == pytest.approx(front["recall@0.05"], abs=0.02)  # 0 disables the virtual views
