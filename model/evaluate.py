@@ -66,7 +66,7 @@ class EvalConfig:
     """TSDF grid resolution for the mesh output."""
     device: str = "cpu"
     """Torch device for the network."""
-    consistency_footprints: float = 2.0
+    consistency_footprints: float = 1.0
     """Reconstructor option: the cross-view consistency filter with registered poses (0 disables)."""
     carve_dilate_px: int | None = 2
     """Reconstructor option: silhouette carving mask growth in pixels (None disables carving)."""

@@ -121,7 +121,7 @@ class Reconstructor:
 
     def __init__(self, checkpoint: str | os.PathLike | None = None, device: str | torch.device = "cpu",
                  merge: bool = True, max_gaussians: int | None = None,
-                 model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 2.0,
+                 model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 1.0,
                  carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False,
                  incremental: bool = False) -> None:
         if model is not None:
@@ -135,7 +135,10 @@ class Reconstructor:
         self.consistency_footprints = consistency_footprints
         """Before merging, drop Gaussians of views >= 1 farther than this many footprints from view 0's and the
         query Gaussians (merge.consistency_filter; 0 disables). Applies to registered (estimated) poses only:
-        with given poses the silhouette carving does this job better (measured, docs/model_training.md)."""
+        with given poses the silhouette carving does this job better (measured, docs/model_training.md).
+        1.0 chosen on data/eval: F@0.05 at 1/2/4/8 views 0.656/0.650/0.656/0.652 and 1.55x the 1-view count at 8
+        views, against 0.656/0.644/0.650/0.641 and 2.19x at 2.0 (0.5: 0.656/0.652/0.654/0.656, 1.23x, but mesh
+        F@0.05 at 8 views 0.464 against 0.474 at 1.0 and 0.494 at 2.0)."""
         self.align_config = align_config
         """Registration settings (polysense.model.view_alignment.AlignConfig; None = its defaults)."""
         self.carve_dilate_px = carve_dilate_px
@@ -152,7 +155,7 @@ class Reconstructor:
         query Gaussians), so :meth:`add_views` costs only the new views: network, registration of the new
         views against view 0, the queries and the views placed so far, the consistency filter, and an
         :class:`~polysense.model.merge.IncrementalMerger` update. The joint default lets views attend to each
-        other: measured +0.01 F@0.05 at 4-8 views on data/eval (docs/model_training.md), at the cost of
+        other: measured +0.005 F@0.05 at 8 views on data/test (0.674 against 0.669), at the cost of
         rerunning every view on each call. Registered poses only (``cam0_from_cam`` needs the joint path)."""
         self._own: ReconOutput | None = None  # incremental state: own-frame outputs of all views so far
         self._poses: np.ndarray | None = None
@@ -416,7 +419,7 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
                       outputs: Sequence[str] = ("gaussians", "mesh", "cameras"), max_gaussians: int | None = None,
                       merge: bool = True, progress: Progress | None = None, device: str = "cpu",
                       reconstructor: Reconstructor | None = None, watertight_mesh: bool = False,
-                      consistency_footprints: float = 2.0) -> dict[str, str]:
+                      consistency_footprints: float = 1.0) -> dict[str, str]:
     """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included)."""
     unknown = set(outputs) - {"gaussians", "mesh", "cameras"}
     if unknown:
@@ -503,7 +506,7 @@ def cli_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--outputs", nargs="+", default=["gaussians", "mesh", "cameras"], choices=["gaussians", "mesh", "cameras"])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--watertight-mesh", action="store_true", help="close the TSDF mesh (space carving fill)")
-    ap.add_argument("--consistency-footprints", type=float, default=2.0,
+    ap.add_argument("--consistency-footprints", type=float, default=1.0,
                     help="drop Gaussians of views >= 1 farther than this many pixel footprints from view 0's and the "
                          "query Gaussians before merging (0 keeps every view)")
     args = ap.parse_args(argv)
