@@ -147,7 +147,7 @@ class Reconstructor:
         that registration could not place (``trusted`` False). None disables both. Runs with given poses
         (``reconstruct(..., cam0_from_cam=...)``) and, if ``carve_estimated_poses``, with registered ones: with
         the shipped model's registered poses it lowered the F-score (misregistered views carve away true
-        surface), with ground-truth poses it raised F@0.05 at 8 views from 0.615 (no carving) to 0.704 (data/eval,
+        surface), with ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
         docs/fusion_sweep.sh)."""
         self.carve_estimated_poses = carve_estimated_poses
         self.incremental = incremental
