@@ -12,7 +12,8 @@ of views 1..N-1 by test-time registration (model/view_alignment.py; skipped when
 given) -> views registration could not place are left out of merging and the mesh -> with given poses,
 silhouette carving (model/silhouette.py); with registered poses, the cross-view consistency filter
 (merge.consistency_filter) -> merging (model/merge.py). ``report.json`` lists each view's registration
-(method, score, silhouette cost, trusted) and the views left out.
+(method, score, silhouette cost, trusted) and the views left out. ``Reconstructor(incremental=True)``
+runs each view through the network alone, so ``add_views`` processes only the new views (see its attribute).
 
 Outputs of :func:`reconstruct_files`: ``gaussians.ply`` (standard 3DGS layout), ``cameras.json`` (dataset
 convention; the world is the first input camera's OpenCV frame), ``mesh.glb`` / ``mesh.ply`` (vertex
@@ -285,10 +286,14 @@ class Reconstructor:
             pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
         timings["pixel_set"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        progress("merge", 0.0)
-        mcfg = MergeConfig(max_count=self.max_gaussians)
         vi = pixel_set.view_index
         trusted = torch.from_numpy(self._trusted(v))
+        if not self.merge:  # the unmerged output of every view so far, as the joint path writes it
+            gaussians, _ = self._merge(pixel_set.index((vi < 0) | trusted[vi.clamp_min(0)]), progress, 0.0)
+            timings["merge"] = time.perf_counter() - t0
+            return self._result(out, gaussians, pixel_set, False, timings)
+        progress("merge", 0.0)
+        mcfg = MergeConfig(max_count=self.max_gaussians)
         is_new = (vi >= start) | ((vi < 0) & (start == 0))  # queries arrive with view 0
         fresh = prune_gaussians(pixel_set.index(is_new & ((vi < 0) | trusted[vi.clamp_min(0)])), mcfg)
         if start > 0 and self.consistency_footprints > 0:  # against view 0 + queries, as in the joint path
@@ -299,10 +304,10 @@ class Reconstructor:
             fresh = consistency_filter(fresh, self.consistency_footprints)
         if self._merger is None:
             self._merger = IncrementalMerger(mcfg)
-        gaussians = self._merger.add(fresh) if self.merge else fresh
+        gaussians = self._merger.add(fresh)
         timings["merge"] = time.perf_counter() - t0
         progress("merge", 1.0)
-        return self._result(out, gaussians, pixel_set, self.merge, timings)
+        return self._result(out, gaussians, pixel_set, True, timings)
 
     def _result(self, out: ReconOutput, gaussians: GaussianSet, pixel_set: GaussianSet, merged: bool,
                 timings: dict[str, float]) -> Result:

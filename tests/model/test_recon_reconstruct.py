@@ -171,6 +171,11 @@ def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
     assert 0.5 * (d_ab + d_ba) < fp
     with pytest.raises(ValueError, match="incremental"):
         inc.add_views([imgs[0]], cam0_from_cam=np.repeat(np.eye(4)[None], 4, 0))
+    # unmerged: every view so far, pruned as the joint path writes it
+    raw = Reconstructor(model=model, incremental=True, merge=False)
+    raw.reconstruct(imgs[:1])
+    r3 = raw.add_views(imgs[1:])
+    assert not r3.merged and set(r3.gaussians.view_index.tolist()) >= {0, 1, 2}
 
 
 def test_bench_add_views_times_both_modes(setup, tmp_path):
