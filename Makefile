@@ -51,13 +51,15 @@ bench: setup
 	$(PY) -m polysense.generator.cli bench all
 
 # The shipped checkpoint's whole recipe: generate the training set (~6 min), then train the `cpu` preset
-# (9,000 steps, 1-6 views, ~70 min); 2 CPU cores. Rerunning resumes from runs/cpu/last.
+# (9,000 steps, 1-6 views, ~70 min); 2 CPU cores. Rerunning resumes from runs/cpu/last. The training
+# curve in docs/training/ is the run's own curve.csv/png (written by polysense train), copied.
 checkpoint: setup
 	$(PY) -m polysense.generator.cli generate --out data/train --count 450 --views 8 --resolution 64 \
 	  --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
 	  --points.uniform-count 0 --no-write-glb --seed 0
 	$(PY) -m polysense.generator.cli train --preset cpu --data-roots data/train --run-dir runs/cpu \
 	  --export model/checkpoints/polysense_small.safetensors
+	mkdir -p docs/training && cp runs/cpu/curve.csv runs/cpu/curve.png runs/cpu/train_config.json docs/training/
 
 # README / docs figures from the demo's output (run `make demo` first).
 figures: setup

@@ -104,6 +104,11 @@ def transform_directions(a_from_b: np.ndarray, dirs_b: np.ndarray) -> np.ndarray
     return np.asarray(dirs_b, dtype=np.float64) @ a_from_b[:3, :3].T
 
 
+IMAGE_UP_CAM_CV = np.array([0.0, -1.0, 0.0])
+"""The image's up direction in OpenCV camera axes (+Y points down the image); read-only."""
+IMAGE_UP_CAM_CV.setflags(write=False)
+
+
 def look_at_world_from_cam_cv(
     eye_world: np.ndarray, target_world: np.ndarray, up_world: np.ndarray = (0.0, 0.0, 1.0)
 ) -> np.ndarray:

@@ -258,7 +258,7 @@ def completion_cameras(centre_cam0: np.ndarray, cfg: MeshConfig) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     c = np.asarray(centre_cam0, np.float64)
-    up = np.array([0.0, -1.0, 0.0])
+    up = frames.IMAGE_UP_CAM_CV
     offset = -c  # centre -> view 0's camera
     out = []
     n = cfg.completion_azimuths

@@ -15,6 +15,7 @@ plain-loop twin for tests.
 from __future__ import annotations
 
 import numpy as np
+from polysense.generator import frames
 
 
 def _disc_setup(points_cam: np.ndarray, sigma: np.ndarray, K_px: np.ndarray, radius_sigmas: float, max_radius_px: int):
@@ -22,8 +23,8 @@ def _disc_setup(points_cam: np.ndarray, sigma: np.ndarray, K_px: np.ndarray, rad
     z = p[:, 2]
     ok = z > 1e-6
     zs = np.where(ok, z, 1.0)
-    u = K_px[0, 0] * p[:, 0] / zs + K_px[0, 1] * p[:, 1] / zs + K_px[0, 2]
-    v = K_px[1, 1] * p[:, 1] / zs + K_px[1, 2]
+    uv = frames.project_points_cv(np.where(ok[:, None], p, [0.0, 0.0, 1.0]), K_px)  # behind: any pixel, ok says
+    u, v = uv[:, 0], uv[:, 1]
     r = np.minimum(radius_sigmas * np.asarray(sigma, np.float64) * K_px[0, 0] / zs, max_radius_px)
     return u, v, z, r, ok
 

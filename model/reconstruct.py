@@ -231,10 +231,7 @@ class Reconstructor:
         t0 = time.perf_counter()
         given = cam0_from_cam is not None
         trusted = self._trusted(len(self.views))
-        usable = pixel_set
-        if not trusted.all():  # views registration could not place add nothing to the merged set
-            vi = pixel_set.view_index
-            usable = pixel_set.index((vi < 0) | torch.from_numpy(trusted)[vi.clamp_min(0)])
+        usable = pixel_set if trusted.all() else self._trusted_only(pixel_set)  # unplaced views add nothing
         carving = len(self.views) > 1 and self.carve_dilate_px is not None and (given or self.carve_estimated_poses)
         carved = self._carve(usable, out) if carving else usable
         timings["carve"] = time.perf_counter() - t0
@@ -254,7 +251,6 @@ class Reconstructor:
         """:meth:`add_views` with ``incremental``: only views ``start ..`` go through the network and the
         registration; their Gaussians are filtered against view 0 + queries and folded into the merged set."""
         from polysense.model.merge import IncrementalMerger, MergeConfig, consistency_filter, prune_gaussians
-        from polysense.model.view_alignment import AlignConfig, align_views
 
         t0 = time.perf_counter()
         progress("network", 0.0)
@@ -266,20 +262,15 @@ class Reconstructor:
         progress("network", 1.0)
         v = len(self.views)
         t0 = time.perf_counter()
-        cfg = self.align_config or AlignConfig()
-        prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
-        if v > 1 and self.align_views:
-            q_keep = own.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
-            T, info = align_views(own.points_own[0].double().cpu().numpy(), own.fg_prob[0].cpu().numpy(),
-                                  np.repeat(np.eye(4)[None], v, 0), own.query_means[0].double().cpu().numpy()[q_keep],
-                                  cfg=cfg, K_px=model_intrinsics(own), start=max(start, 1), fixed_poses=prev,
-                                  fixed_trusted=self._trusted(v) if self.alignment_info else None, view_seed=0)
+        if v > 1 and self.align_views:  # own's poses are the identity (concat_views): the network-pose hypothesis
+            prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
+            out, info = _realign_views(own, self.align_config, start=max(start, 1), fixed_poses=prev,
+                                       fixed_trusted=self._trusted(v), view_seed=0)
         else:
-            T, info = np.repeat(np.eye(4)[None], v, 0), [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
-        self._poses = T
+            out, info = own, [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
+        self._poses = out.cam0_from_cam[0].double().cpu().numpy()
         old = {rec["view"]: rec for rec in self.alignment_info}
         self.alignment_info = [old[r["view"]] if r.get("method") == "fixed" and r["view"] in old else r for r in info]
-        out = with_poses(own, torch.from_numpy(T)[None])
         timings["align_views"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.inference_mode():
@@ -287,15 +278,14 @@ class Reconstructor:
         timings["pixel_set"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         vi = pixel_set.view_index
-        trusted = torch.from_numpy(self._trusted(v))
         if not self.merge:  # the unmerged output of every view so far, as the joint path writes it
-            gaussians, _ = self._merge(pixel_set.index((vi < 0) | trusted[vi.clamp_min(0)]), progress, 0.0)
+            gaussians, _ = self._merge(self._trusted_only(pixel_set), progress, 0.0)
             timings["merge"] = time.perf_counter() - t0
             return self._result(out, gaussians, pixel_set, False, timings)
         progress("merge", 0.0)
         mcfg = MergeConfig(max_count=self.max_gaussians)
         is_new = (vi >= start) | ((vi < 0) & (start == 0))  # queries arrive with view 0
-        fresh = prune_gaussians(pixel_set.index(is_new & ((vi < 0) | trusted[vi.clamp_min(0)])), mcfg)
+        fresh = prune_gaussians(self._trusted_only(pixel_set.index(is_new)), mcfg)
         if start > 0 and self.consistency_footprints > 0:  # against view 0 + queries, as in the joint path
             ref = prune_gaussians(pixel_set.index(vi <= 0), mcfg)
             both = consistency_filter(GaussianSet.cat([ref, fresh]), self.consistency_footprints)
@@ -330,6 +320,12 @@ class Reconstructor:
             colors_rgb=np.stack([v.image for v in self.views]).astype(np.float32),
             merged=merged, timings_s=timings, output=out, view_trusted=self._trusted(len(self.views)),
         )
+
+    def _trusted_only(self, g: GaussianSet) -> GaussianSet:
+        """``g`` without the Gaussians of views registration could not place (query Gaussians stay)."""
+        trusted = torch.from_numpy(self._trusted(len(self.views)))
+        vi = g.view_index
+        return g.index((vi < 0) | trusted[vi.clamp_min(0)])
 
     def _trusted(self, v: int) -> np.ndarray:
         trusted = np.ones(v, bool)
@@ -384,8 +380,9 @@ class Reconstructor:
         return g, False
 
 
-def _realign_views(out: ReconOutput, cfg=None) -> tuple[ReconOutput, list[dict]]:
-    """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along)."""
+def _realign_views(out: ReconOutput, cfg=None, **incremental) -> tuple[ReconOutput, list[dict]]:
+    """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along).
+    ``incremental``: align_views's start / fixed_poses / fixed_trusted / view_seed (the incremental mode)."""
     from polysense.model.view_alignment import AlignConfig, align_views
 
     T_pred = out.cam0_from_cam[0].double().cpu().numpy()  # [V, 4, 4]
@@ -393,7 +390,7 @@ def _realign_views(out: ReconOutput, cfg=None) -> tuple[ReconOutput, list[dict]]
     cfg = cfg or AlignConfig()
     q_keep = out.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
     T_new, info = align_views(own, out.fg_prob[0].cpu().numpy(), T_pred, out.query_means[0].double().cpu().numpy()[q_keep],
-                              cfg=cfg, K_px=model_intrinsics(out))
+                              cfg=cfg, K_px=model_intrinsics(out), **incremental)
     return with_poses(out, torch.from_numpy(T_new)[None]), info
 
 
