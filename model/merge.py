@@ -22,7 +22,11 @@ Algorithm (a footprint-adaptive, detail-adaptive multi-level hash grid)
        colour standard deviation <= ``color_tol``). At a Gaussian's own base level it is fused regardless
        (with the other base-level members of its cell). Flat, uniformly coloured regions therefore end in
        cells up to ``2**max_coarsen_levels`` times larger (16x fewer Gaussians per area at the default 2 levels), curved or
-       textured regions stay at the footprint scale.
+       textured regions stay at the footprint scale. **Duplicates that disagree** (cross-view rule): a group
+       that fails is still accepted when each view's members (the queries counting as one view) pass on their
+       own and the whole group lies within ``cross_view_planarity_tol`` footprints of a plane; colour is then
+       compared within views only. So two views' copies of a flat face that a small pose error offsets, tilts
+       or shades differently fuse instead of splitting their cells.
     4. **Fuse** each group by moment matching with weights ``w = confidence``: position = weighted mean,
        covariance = weighted mean of (member covariance + outer product of its offset from the mean),
        converted back to scales + quaternion by eigendecomposition; colour and opacity = weighted means;
@@ -35,9 +39,9 @@ Algorithm (a footprint-adaptive, detail-adaptive multi-level hash grid)
 Because fusion preserves the first and second moments of each group, merging an already merged set with
 new Gaussians reproduces (up to colour-variance information lost in fused Gaussians) the decisions of one
 merge of everything; :class:`IncrementalMerger` relies on that (tolerance checked in tests/model/test_merge.py:
-count within 10 %, symmetric mean-to-mean Chamfer below half the median footprint).
+count within 20 %, symmetric mean-to-mean Chamfer below half the median footprint).
 
-:func:`merge_gaussians` is the vectorized torch path; :func:`merge_gaussians_reference` is its plain-loop
+:func:`merge_gaussians` is the vectorized path (numpy grouping statistics, torch fusion); :func:`merge_gaussians_reference` is its plain-loop
 twin (numpy, dicts), compared in the tests.
 """
 
@@ -79,6 +83,13 @@ class MergeConfig:
     """Normals agree when the RMS sine of their angles to the group's mean (unoriented) normal axis is at most
     sin(this): 1 - the largest eigenvalue of the confidence-weighted mean of n n^T <= sin^2(this). A
     Gaussian's normal is its thinnest axis (a pixel surfel's predicted normal, model/network.py)."""
+    cross_view_planarity_tol: float = 2.0
+    """Duplicates that disagree: a group that fails the tests above is still accepted when the members of
+    each view (the queries counting as one more view) pass them on their own, the whole group's thinnest-axis
+    standard deviation is <= this x the mean footprint and its colours agree. Two views' copies of one flat
+    face, offset or tilted by a registration error that the consistency filter let through (up to its
+    tolerance), then fuse into one coarse Gaussian instead of splitting the cell into base-level ones. 0
+    disables."""
     color_tol: float = 0.06
     """A group's colours agree when their RMS standard deviation (RGB in [0, 1]) <= this."""
     min_opacity: float = 0.02
@@ -145,11 +156,6 @@ def thin_axes(g: GaussianSet) -> Tensor:
     return torch.gather(rot, 2, thin[:, None, None].expand(-1, 3, 1)).squeeze(-1)  # column of the thin axis
 
 
-def normal_bins(g: GaussianSet) -> Tensor:
-    """[N] int64 in {0, 1, 2}: the coordinate axis closest to each Gaussian's thinnest axis (its unoriented normal)."""
-    return torch.argmax(thin_axes(g).abs(), dim=-1)
-
-
 def apply_budget(g: GaussianSet, max_count: int | None) -> GaussianSet:
     """Keep the ``max_count`` Gaussians with the largest confidence x opacity (original order kept)."""
     if max_count is None or len(g) <= max_count:
@@ -157,16 +163,6 @@ def apply_budget(g: GaussianSet, max_count: int | None) -> GaussianSet:
     score = g.confidence * g.opacities
     top = torch.topk(score, max_count).indices
     return g.index(torch.sort(top).values)
-
-
-def _cell_keys(means64: Tensor, level: int) -> Tensor:
-    """[M] int64 hash of the level-``level`` cell containing each mean (exact while |cell index| < 2**20)."""
-    ijk = torch.floor(means64 / (2.0**level)).long()
-    if bool((ijk.abs() >= _HASH_OFFSET - 1).any()):
-        # Coordinates too large for the packed key: fall back to exact row-unique keys.
-        return torch.unique(ijk, dim=0, return_inverse=True)[1]
-    ijk = ijk + _HASH_OFFSET
-    return (ijk[:, 0] << (2 * _HASH_BITS)) | (ijk[:, 1] << _HASH_BITS) | ijk[:, 2]
 
 
 def _scatter_sum(values: Tensor, index: Tensor, n_groups: int) -> Tensor:
@@ -187,48 +183,135 @@ def _covariance_to_scales_quats(cov: Tensor) -> tuple[Tensor, Tensor]:
 # --- fast path ---------------------------------------------------------------------------------
 
 
-def _group_labels(
-    means64: Tensor,
-    cov64: Tensor,
-    colors64: Tensor,
-    w64: Tensor,
-    fp64: Tensor,
-    lvl0: Tensor,
-    nbin: Tensor,
-    cfg: MergeConfig,
-    normals64: Tensor,
-) -> Tensor:
-    """[N] int64 label of the fused group each Gaussian ends in (step 3 of the module docstring)."""
-    n = means64.shape[0]
-    labels = torch.full((n,), -1, dtype=torch.long)
-    second = cov64 + means64[:, :, None] * means64[:, None, :]  # [N,3,3] E[x x^T] per Gaussian
-    nn = normals64[:, :, None] * normals64[:, None, :]  # [N,3,3] n n^T (sign-free)
+_SYM6 = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))  # the 6 entries of a symmetric 3x3: xx yy zz xy xz yz
+
+# The grouping statistics below run in numpy: the arrays are small (hundreds to thousands of groups per level)
+# and numpy's per-operation overhead is a fraction of torch's (measured 37 against 86 us for the eigenvalues of
+# 300 matrices), which is what this step's cost is made of.
+
+
+def _sym6(m: np.ndarray) -> np.ndarray:
+    """[N,3,3] symmetric -> [N,6] (xx, yy, zz, xy, xz, yz)."""
+    return np.stack([m[:, i, j] for i, j in _SYM6], -1)
+
+
+def sym3_eigvals_extremes(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest and largest eigenvalue of symmetric 3x3 matrices given as [N,6] (xx, yy, zz, xy, xz, yz),
+    closed form (Smith 1961, the trigonometric solution of the characteristic cubic): far cheaper than a
+    batched ``eigvalsh`` on many tiny matrices. Twin: ``np.linalg.eigvalsh`` (tests/model/test_merge.py)."""
+    xx, yy, zz, xy, xz, yz = np.moveaxis(a, -1, 0)
+    q = (xx + yy + zz) / 3.0
+    p1 = xy * xy + xz * xz + yz * yz
+    p = np.sqrt(((xx - q) ** 2 + (yy - q) ** 2 + (zz - q) ** 2 + 2.0 * p1) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    bxx, byy, bzz = (xx - q) / safe, (yy - q) / safe, (zz - q) / safe
+    bxy, bxz, byz = xy / safe, xz / safe, yz / safe
+    det = bxx * (byy * bzz - byz * byz) - bxy * (bxy * bzz - byz * bxz) + bxz * (bxy * byz - byy * bxz)
+    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    return q + 2.0 * p * np.cos(phi + 2.0 * math.pi / 3.0), q + 2.0 * p * np.cos(phi)
+
+
+def _packed_moments(means: np.ndarray, cov: np.ndarray, colors: np.ndarray, w: np.ndarray, fp: np.ndarray,
+                    normals: np.ndarray) -> np.ndarray:
+    """[N, 23] per-Gaussian weighted moments, summed per group in one call: w | w x (3) | w E[x x^T] (6) |
+    w c (3) | w c^2 (3) | w footprint | w n n^T (6)."""
+    second = cov + means[:, :, None] * means[:, None, :]  # E[x x^T] per Gaussian
+    nn = normals[:, :, None] * normals[:, None, :]  # n n^T (sign-free)
+    cols = [np.ones((len(w), 1)), means, _sym6(second), colors, colors**2, fp[:, None], _sym6(nn)]
+    return w[:, None] * np.concatenate(cols, 1)
+
+
+def _group_by(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Group equal keys: (inverse [M] in 0..G-1, ascending key order, the order [M] that sorts by group,
+    each group's start in that order [G])."""
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    first = np.empty(len(sk), bool)
+    first[:1] = True
+    np.not_equal(sk[1:], sk[:-1], out=first[1:])
+    inv = np.empty(len(sk), np.int64)
+    inv[order] = np.cumsum(first) - 1
+    return inv, order, np.flatnonzero(first)
+
+
+def _group_stats(rows: np.ndarray, order: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per group of ``rows`` (packed moments of the members; groups given by :func:`_group_by`): thinnest-axis
+    variance of the confidence-weighted total covariance, mean colour variance, mean footprint, normal spread
+    (1 - largest eigenvalue of the weighted mean n n^T), total weight."""
+    tot = np.add.reduceat(rows[order], starts, axis=0)
+    m = tot[:, 1:] / tot[:, :1]
+    mean, second, c_mean, c_sq, fp_mean, nn = m[:, 0:3], m[:, 3:9], m[:, 9:12], m[:, 12:15], m[:, 15], m[:, 16:22]
+    outer = np.stack([mean[:, i] * mean[:, j] for i, j in _SYM6], -1)
+    thin_var = np.maximum(sym3_eigvals_extremes(second - outer)[0], 0.0)
+    c_var = np.maximum(c_sq - c_mean**2, 0.0).mean(-1)
+    spread = 1.0 - sym3_eigvals_extremes(nn)[1]
+    return thin_var, c_var, fp_mean, spread
+
+
+def _planar_ok(thin_var: np.ndarray, c_var: np.ndarray, fp_mean: np.ndarray, spread: np.ndarray,
+               cfg: MergeConfig) -> np.ndarray:
+    """The acceptance test of one group on its own (planar for its normals' coherence, colours agree)."""
     max_sin2 = math.sin(math.radians(cfg.normal_coherence_deg)) ** 2
+    tol = np.where(spread <= max_sin2, max(cfg.planarity_tol, cfg.coherent_planarity_tol), cfg.planarity_tol)
+    return (thin_var <= (tol * fp_mean) ** 2) & (c_var <= cfg.color_tol**2)
+
+
+def _cell_keys(means: np.ndarray, level: int) -> np.ndarray:
+    """[M] int64 key of the level-``level`` cell containing each mean (any injective packing will do)."""
+    ijk = np.floor(means / (2.0**level)).astype(np.int64)
+    if np.abs(ijk).max(initial=0) >= _HASH_OFFSET - 1:
+        return np.unique(ijk, axis=0, return_inverse=True)[1].reshape(-1)
+    ijk += _HASH_OFFSET
+    return (ijk[:, 0] << (2 * _HASH_BITS)) | (ijk[:, 1] << _HASH_BITS) | ijk[:, 2]
+
+
+def _group_labels(
+    means: np.ndarray,
+    cov: np.ndarray,
+    colors: np.ndarray,
+    w: np.ndarray,
+    fp: np.ndarray,
+    lvl0: np.ndarray,
+    nbin: np.ndarray,
+    cfg: MergeConfig,
+    normals: np.ndarray,
+    views: np.ndarray,
+) -> np.ndarray:
+    """[N] int64 label of the fused group each Gaussian ends in (step 3 of the module docstring); float64
+    numpy inputs."""
+    n = means.shape[0]
+    labels = np.full(n, -1, np.int64)
+    packed = _packed_moments(means, cov, colors, w, fp, normals)
+    view_key = np.maximum(views, -1) + 1  # queries (-1) are their own "view"
+    n_view_keys = int(view_key.max()) + 1 if n else 1
+    cross = cfg.cross_view_planarity_tol > 0 and n_view_keys > 1
     d = cfg.max_coarsen_levels
     next_label = 0
-    base = torch.unique(lvl0).tolist()
-    levels = sorted({b + k for b in base for k in range(d + 1)}, reverse=True)  # only levels with participants
+    levels = sorted({int(b) + k for b in np.unique(lvl0) for k in range(d + 1)}, reverse=True)  # with participants
     for level in levels:
-        active = (labels < 0) & (lvl0 <= level) & (lvl0 + d >= level)
-        idx = active.nonzero().squeeze(1)
-        if idx.numel() == 0:
+        idx = np.flatnonzero((labels < 0) & (lvl0 <= level) & (lvl0 + d >= level))
+        if idx.size == 0:
             continue
-        cell = torch.unique(_cell_keys(means64[idx], level), return_inverse=True)[1]
-        inv = torch.unique(cell * 3 + nbin[idx], return_inverse=True)[1] if cfg.split_by_normal else cell
-        n_groups = int(inv.max()) + 1
-        w = w64[idx]
-        W = _scatter_sum(w, inv, n_groups)
-        mean = _scatter_sum(w[:, None] * means64[idx], inv, n_groups) / W[:, None]
-        cov = _scatter_sum(w[:, None, None] * second[idx], inv, n_groups) / W[:, None, None]
-        cov = cov - mean[:, :, None] * mean[:, None, :]
-        thin_var = torch.linalg.eigvalsh(cov)[:, 0].clamp_min(0.0)
-        c_mean = _scatter_sum(w[:, None] * colors64[idx], inv, n_groups) / W[:, None]
-        c_sq = _scatter_sum(w[:, None] * colors64[idx] ** 2, inv, n_groups) / W[:, None]
-        c_var = (c_sq - c_mean**2).clamp_min(0.0).mean(-1)
-        fp_mean = _scatter_sum(w * fp64[idx], inv, n_groups) / W
-        spread = 1.0 - torch.linalg.eigvalsh(_scatter_sum(w[:, None, None] * nn[idx], inv, n_groups) / W[:, None, None])[:, -1]
-        tol = torch.where(spread <= max_sin2, max(cfg.planarity_tol, cfg.coherent_planarity_tol), cfg.planarity_tol)
-        ok = (thin_var <= (tol * fp_mean) ** 2) & (c_var <= cfg.color_tol**2)
+        cell_key = _cell_keys(means[idx], level)
+        cell, order, starts = _group_by(cell_key)
+        if cfg.split_by_normal:
+            inv, order, starts = _group_by(cell * 3 + nbin[idx])
+        else:
+            inv = cell
+        n_groups = len(starts)
+        rows = packed[idx]
+        thin_var, c_var, fp_mean, spread = _group_stats(rows, order, starts)
+        ok = _planar_ok(thin_var, c_var, fp_mean, spread, cfg)
+        if cross and not bool(ok.all()):
+            # Step 3's cross-view rule: every view's members pass on their own (colour included) and the whole
+            # group is within cross_view_planarity_tol footprints of a plane; colour is not compared across
+            # views (view-dependent shading of one surface).
+            sub, s_order, s_starts = _group_by(inv * n_view_keys + view_key[idx])
+            sub_ok = _planar_ok(*_group_stats(rows, s_order, s_starts), cfg)
+            sub_group = inv[s_order[s_starts]]
+            all_sub_ok = np.ones(n_groups, bool)
+            np.logical_and.at(all_sub_ok, sub_group, sub_ok)
+            ok |= all_sub_ok & (thin_var <= (cfg.cross_view_planarity_tol * fp_mean) ** 2)
         forced = lvl0[idx] == level
         take_ok = ok[inv]
         take_forced = forced & ~take_ok
@@ -238,8 +321,9 @@ def _group_labels(
     return labels
 
 
-def _fuse_groups(g: GaussianSet, labels: Tensor, fp: Tensor) -> GaussianSet:
-    """Moment-matched fusion of the Gaussians sharing a label (step 4 of the module docstring)."""
+def _fuse_groups(g: GaussianSet, labels: Tensor, fp: Tensor, cov64: Tensor) -> GaussianSet:
+    """Moment-matched fusion of the Gaussians sharing a label (step 4 of the module docstring); ``cov64``:
+    the members' covariances [N,3,3] float64."""
     _, inv, counts = torch.unique(labels, return_inverse=True, return_counts=True)
     single_group = counts[inv] == 1
     singles = g.index(single_group)
@@ -254,7 +338,7 @@ def _fuse_groups(g: GaussianSet, labels: Tensor, fp: Tensor) -> GaussianSet:
     mu = gm.means.double()
     W = _scatter_sum(w, inv_m, n_m)
     mean = _scatter_sum(w[:, None] * mu, inv_m, n_m) / W[:, None]
-    second = gm.covariances().double() + mu[:, :, None] * mu[:, None, :]
+    second = cov64[multi] + mu[:, :, None] * mu[:, None, :]
     cov = _scatter_sum(w[:, None, None] * second, inv_m, n_m) / W[:, None, None] - mean[:, :, None] * mean[:, None, :]
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     scales, quats = _covariance_to_scales_quats(cov)
@@ -317,18 +401,21 @@ def _merge_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
     if len(g) > 0:
         fp = effective_footprint(g, cfg)
         lvl0 = base_levels(fp, cfg)
-        labels = _group_labels(
-            g.means.double(),
-            g.covariances().double(),
-            g.colors_rgb.double(),
-            g.confidence.double().clamp_min(_EPS_W),
-            fp.double(),
-            lvl0,
-            normal_bins(g),
+        cov = g.covariances().double()
+        normals = thin_axes(g)
+        labels = torch.from_numpy(_group_labels(
+            g.means.double().numpy(),
+            cov.numpy(),
+            g.colors_rgb.double().numpy(),
+            g.confidence.double().clamp_min(_EPS_W).numpy(),
+            fp.double().numpy(),
+            lvl0.numpy(),
+            torch.argmax(normals.abs(), dim=-1).numpy(),  # normal_bins
             cfg,
-            thin_axes(g).double(),
-        )
-        g = _fuse_groups(g, labels, fp)
+            normals.double().numpy(),
+            g.view_index.numpy(),
+        ))
+        g = _fuse_groups(g, labels, fp, cov)
     if passthrough is not None and len(passthrough) > 0:
         g = GaussianSet.cat([g, passthrough])
     return apply_budget(g, cfg.max_count).to(device)
@@ -379,7 +466,8 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
                 key = tuple(int(v) for v in np.floor(means[i] / (2.0**level)))
                 key = key + ((nbins[i],) if cfg.split_by_normal else (-1,))
                 cells.setdefault(key, []).append(i)
-            for key, members in cells.items():
+            def test(members: list[int]) -> tuple[bool, float, float]:
+                """(passes on its own, thinnest-axis variance, mean footprint) of one group."""
                 W = sum(w_all[i] for i in members)
                 mean = sum(w_all[i] * means[i] for i in members) / W
                 second = sum(w_all[i] * (covs[i] + np.outer(means[i], means[i])) for i in members) / W
@@ -391,7 +479,16 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
                 nn = sum(w_all[i] * np.outer(normals[i], normals[i]) for i in members) / W
                 coherent = 1.0 - np.linalg.eigvalsh(nn)[-1] <= max_sin2
                 tol = max(cfg.planarity_tol, cfg.coherent_planarity_tol) if coherent else cfg.planarity_tol
-                ok = thin_var <= (tol * fp_mean) ** 2 and c_var <= cfg.color_tol**2
+                return thin_var <= (tol * fp_mean) ** 2 and c_var <= cfg.color_tol**2, thin_var, fp_mean
+
+            for key, members in cells.items():
+                ok, thin_var, fp_mean = test(members)
+                if not ok and cfg.cross_view_planarity_tol > 0:
+                    by_view: dict[int, list[int]] = {}
+                    for i in members:
+                        by_view.setdefault(max(int(g.view_index[i]), -1), []).append(i)
+                    ok = (len(by_view) > 1 and all(test(m)[0] for m in by_view.values())
+                          and thin_var <= (cfg.cross_view_planarity_tol * fp_mean) ** 2)
                 for i in members:
                     if ok:
                         group_of[i] = (level, key, "ok")
