@@ -129,8 +129,8 @@ class MergeConfig:
 def prune_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
     """Drop near-transparent, low-confidence and non-finite Gaussians."""
     keep = (g.opacities >= cfg.min_opacity) & (g.confidence >= cfg.min_confidence)
-    keep &= torch.isfinite(g.means).all(-1) & torch.isfinite(g.scales).all(-1) & torch.isfinite(g.quats_wxyz).all(-1)
-    keep &= torch.isfinite(g.colors_rgb).all(-1) & torch.isfinite(g.opacities) & torch.isfinite(g.confidence)
+    fields = torch.cat([g.means, g.scales, g.quats_wxyz, g.colors_rgb, g.opacities[:, None], g.confidence[:, None]], 1)
+    keep &= torch.isfinite(fields).all(-1)
     return g if bool(keep.all()) else g.index(keep)
 
 
@@ -165,19 +165,11 @@ def apply_budget(g: GaussianSet, max_count: int | None) -> GaussianSet:
     return g.index(torch.sort(top).values)
 
 
-def _scatter_sum(values: Tensor, index: Tensor, n_groups: int) -> Tensor:
-    out = torch.zeros((n_groups,) + values.shape[1:], dtype=values.dtype, device=values.device)
-    return out.index_add_(0, index, values)
-
-
-def _covariance_to_scales_quats(cov: Tensor) -> tuple[Tensor, Tensor]:
+def _covariance_to_scales_quats(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """[G,3,3] float64 covariances -> scales [G,3] (standard deviations) and unit quaternions wxyz [G,4]."""
-    evals, evecs = torch.linalg.eigh(cov)
-    det = torch.linalg.det(evecs)
-    evecs = evecs * torch.where(det < 0, -1.0, 1.0).to(evecs.dtype)[:, None, None]
-    scales = torch.sqrt(evals.clamp_min(_MIN_SCALE**2))
-    quats = torch.from_numpy(frames.matrix_to_quat_wxyz(evecs.cpu().numpy()))
-    return scales, quats
+    evals, evecs = np.linalg.eigh(cov)
+    evecs = evecs * np.where(np.linalg.det(evecs) < 0, -1.0, 1.0)[:, None, None]
+    return np.sqrt(np.maximum(evals, _MIN_SCALE**2)), frames.matrix_to_quat_wxyz(evecs)
 
 
 # --- fast path ---------------------------------------------------------------------------------
@@ -321,47 +313,47 @@ def _group_labels(
     return labels
 
 
-def _fuse_groups(g: GaussianSet, labels: Tensor, fp: Tensor, cov64: Tensor) -> GaussianSet:
-    """Moment-matched fusion of the Gaussians sharing a label (step 4 of the module docstring); ``cov64``:
-    the members' covariances [N,3,3] float64."""
-    _, inv, counts = torch.unique(labels, return_inverse=True, return_counts=True)
-    single_group = counts[inv] == 1
-    singles = g.index(single_group)
-    multi = ~single_group
-    if not bool(multi.any()):
+def _fuse_groups(g: GaussianSet, labels: np.ndarray, fp: np.ndarray, cov64: np.ndarray) -> GaussianSet:
+    """Moment-matched fusion of the Gaussians sharing a label (step 4 of the module docstring); ``fp``: the
+    effective footprints [N], ``cov64``: the members' covariances [N,3,3] (float64 numpy)."""
+    inv, order, starts = _group_by(labels)
+    counts = np.diff(np.append(starts, len(labels)))
+    multi = counts[inv] > 1
+    singles = g.index(torch.from_numpy(~multi))
+    if not multi.any():
         return singles
-    _, inv_m = torch.unique(inv[multi], return_inverse=True)
-    n_m = int(inv_m.max()) + 1
-    gm = g.index(multi)
+    # groups of two or more, in label order: members sorted by group, group starts among them
+    order_m = order[multi[order]]
+    starts_m = np.flatnonzero(np.r_[True, inv[order_m][1:] != inv[order_m][:-1]])
+    w = np.maximum(g.confidence.double().numpy()[order_m], _EPS_W)
+    mu = g.means.double().numpy()[order_m]
+    vi = g.view_index.numpy()[order_m]
+    is_px = vi >= 0
+    second = cov64[order_m] + mu[:, :, None] * mu[:, None, :]
+    cols = [np.ones((len(w), 1)), mu, second.reshape(-1, 9), g.colors_rgb.double().numpy()[order_m],
+            g.opacities.double().numpy()[order_m, None], fp[order_m, None]]
+    tot = np.add.reduceat(w[:, None] * np.concatenate(cols, 1), starts_m, axis=0)
+    m = tot[:, 1:] / tot[:, :1]
+    mean, colors, opac, footprint = m[:, 0:3], m[:, 12:15], m[:, 15], m[:, 16]
+    cov = m[:, 3:12].reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
+    scales, quats = _covariance_to_scales_quats(0.5 * (cov + cov.transpose(0, 2, 1)))
+    conf = np.add.reduceat(g.confidence.double().numpy()[order_m], starts_m)
+    n_px = np.add.reduceat(is_px.astype(np.int64), starts_m)
+    big = np.iinfo(np.int64).max
+    view_index = np.minimum.reduceat(np.where(is_px, vi, big), starts_m)
+    view_index = np.where(n_px > 0, view_index, -1)  # -1: a group made only of queries
+    footprint = np.where(n_px > 0, footprint, 0.0)
     dtype = g.means.dtype
-    w = gm.confidence.double().clamp_min(_EPS_W)
-    mu = gm.means.double()
-    W = _scatter_sum(w, inv_m, n_m)
-    mean = _scatter_sum(w[:, None] * mu, inv_m, n_m) / W[:, None]
-    second = cov64[multi] + mu[:, :, None] * mu[:, None, :]
-    cov = _scatter_sum(w[:, None, None] * second, inv_m, n_m) / W[:, None, None] - mean[:, :, None] * mean[:, None, :]
-    cov = 0.5 * (cov + cov.transpose(-1, -2))
-    scales, quats = _covariance_to_scales_quats(cov)
-    colors = _scatter_sum(w[:, None] * gm.colors_rgb.double(), inv_m, n_m) / W[:, None]
-    opac = _scatter_sum(w * gm.opacities.double(), inv_m, n_m) / W
-    conf = _scatter_sum(gm.confidence.double(), inv_m, n_m)
-    is_q = gm.view_index < 0
-    q_only = _scatter_sum((~is_q).double(), inv_m, n_m) == 0
-    footprint = _scatter_sum(w * fp[multi].double(), inv_m, n_m) / W
-    footprint = torch.where(q_only, torch.zeros_like(footprint), footprint)
-    big = torch.iinfo(torch.long).max
-    vi = torch.where(is_q, torch.full_like(gm.view_index, big), gm.view_index)
-    view_index = torch.full((n_m,), big, dtype=torch.long).scatter_reduce(0, inv_m, vi, reduce="amin")
-    view_index = torch.where(view_index == big, torch.full_like(view_index, -1), view_index)
+    t = lambda a, dt=dtype: torch.from_numpy(np.ascontiguousarray(a)).to(dt)  # noqa: E731
     fused = GaussianSet(
-        means=mean.to(dtype),
-        quats_wxyz=quats.to(dtype),
-        scales=scales.to(dtype),
-        opacities=opac.clamp(1e-6, 1 - 1e-6).to(dtype),
-        colors_rgb=colors.clamp(0.0, 1.0).to(dtype),
-        confidence=conf.to(g.confidence.dtype),
-        view_index=view_index,
-        footprint=footprint.to(g.footprint.dtype),
+        means=t(mean),
+        quats_wxyz=t(quats),
+        scales=t(scales),
+        opacities=t(np.clip(opac, 1e-6, 1 - 1e-6)),
+        colors_rgb=t(np.clip(colors, 0.0, 1.0)),
+        confidence=t(conf, g.confidence.dtype),
+        view_index=t(view_index, torch.long),
+        footprint=t(footprint, g.footprint.dtype),
     )
     return GaussianSet.cat([singles, fused])
 
@@ -401,11 +393,11 @@ def _merge_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
     if len(g) > 0:
         fp = effective_footprint(g, cfg)
         lvl0 = base_levels(fp, cfg)
-        cov = g.covariances().double()
+        cov = g.covariances().double().numpy()
         normals = thin_axes(g)
-        labels = torch.from_numpy(_group_labels(
+        labels = _group_labels(
             g.means.double().numpy(),
-            cov.numpy(),
+            cov,
             g.colors_rgb.double().numpy(),
             g.confidence.double().clamp_min(_EPS_W).numpy(),
             fp.double().numpy(),
@@ -414,8 +406,8 @@ def _merge_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
             cfg,
             normals.double().numpy(),
             g.view_index.numpy(),
-        ))
-        g = _fuse_groups(g, labels, fp, cov)
+        )
+        g = _fuse_groups(g, labels, fp.double().numpy(), cov)
     if passthrough is not None and len(passthrough) > 0:
         g = GaussianSet.cat([g, passthrough])
     return apply_budget(g, cfg.max_count).to(device)
