@@ -136,7 +136,7 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         a, b = rows[0], rows[-1]
         lines += ["", f"Growth from {a['views']} to {b['views']} views: network x{b['network'] / a['network']:.2f}, "
                       f"wall x{b['wall_s'] / a['wall_s']:.2f} (views x{b['views'] / a['views']:.0f})."]
-        share = ", ".join(f"{r['views']} views {100 * r['merge'] / r['network']:.0f} %" for r in rows if r.get("merge") and r["network"])
+        share = ", ".join(f"{r['views']} view{'s' if r['views'] != 1 else ''} {100 * r['merge'] / r['network']:.0f} %" for r in rows if r.get("merge") and r["network"])
         lines += ["", f"Merge stage (pruning, consistency filter, merging) as a share of network time: {share} "
                       "(issue aim: under 10 % at 8 views)."]
     if add_rows:
