@@ -27,7 +27,7 @@ from polysense.model import checkpoint as ckpt
 from polysense.model.network import ModelConfig, ReconNet
 from polysense.model.reconstruct import Reconstructor, reconstruct_files
 
-STAGES = ("load_images", "network", "align_views", "merge", "write_gaussians", "mesh", "write_cameras")
+STAGES = ("load_images", "network", "align_views", "consistency_filter", "merge", "write_gaussians", "mesh", "write_cameras")
 
 
 def _blob_image(rng: np.random.Generator, size: int) -> np.ndarray:
@@ -116,6 +116,12 @@ def bench_training(data: str, steps: int, tmp: Path) -> dict:
             "data_wait_fraction": s["data_wait_fraction"], "wall_s": time.perf_counter() - t0}
 
 
+def _share_of_network(row: dict, stages: tuple[str, ...]) -> str:
+    """'8 views 12 %': these stages' time as a share of the network's, for one benchmark row."""
+    pct = 100 * sum(row[k] or 0.0 for k in stages) / row["network"]
+    return f"{row['views']} view{'s' if row['views'] != 1 else ''} {pct:.0f} %"
+
+
 def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict, add_rows: list[dict] | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fmt = lambda x: "–" if x is None else (f"{x:.3f}" if isinstance(x, float) else str(x))  # noqa: E731
@@ -125,19 +131,21 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         f"{meta['device']}; model: {meta['model']} ({meta['params_m']:.2f} M parameters, input {meta['image_size']}²); "
         f"inputs {meta['input_size']}² RGBA PNGs; median of {meta['repeats']} runs after a warm-up. "
         "`wall` is image files to written `gaussians.ply`/`cameras.json`/mesh, model loading excluded.", "",
-        "| views | load images s | network s | align views s | merge s | write PLY s | mesh s | wall s | Gaussians written | pixel Gaussians | merged | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| views | load images s | network s | align views s | prune + consistency filter s | merge s | write PLY s | mesh s | wall s | Gaussians written | pixel Gaussians | merged | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append("| " + " | ".join(fmt(r[k]) for k in ("views", "load_images", "network", "align_views", "merge", "write_gaussians",
+        lines.append("| " + " | ".join(fmt(r[k]) for k in ("views", "load_images", "network", "align_views", "consistency_filter", "merge", "write_gaussians",
                                                           "mesh", "wall_s", "gaussians_written", "pixel_gaussians",
                                                           "merged", "peak_rss_mb")) + " |")
     if len(rows) >= 2:
         a, b = rows[0], rows[-1]
         lines += ["", f"Growth from {a['views']} to {b['views']} views: network x{b['network'] / a['network']:.2f}, "
                       f"wall x{b['wall_s'] / a['wall_s']:.2f} (views x{b['views'] / a['views']:.0f})."]
-        share = ", ".join(f"{r['views']} view{'s' if r['views'] != 1 else ''} {100 * r['merge'] / r['network']:.0f} %" for r in rows if r.get("merge") and r["network"])
-        lines += ["", f"Merge stage (pruning, consistency filter, merging) as a share of network time: {share} "
+        merging = ", ".join(_share_of_network(r, ("merge",)) for r in rows if r["network"])
+        stage = ", ".join(_share_of_network(r, ("consistency_filter", "merge")) for r in rows if r["network"])
+        lines += ["", f"Merging (`merge_gaussians`) as a share of network time: {merging}. With the pruning and the "
+                      f"consistency filter before it: {stage} "
                       "(issue aim: under 10 % at 8 views)."]
     if add_rows:
         lines += ["", "## Adding one view at a time (`add_views`)", "",
@@ -162,7 +170,7 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     v = [r["views"] for r in rows]
-    for st in ("network", "merge", "mesh", "load_images", "write_gaussians"):
+    for st in ("network", "consistency_filter", "merge", "mesh", "load_images", "write_gaussians"):
         if all(r[st] is not None for r in rows):
             ax.plot(v, [r[st] for r in rows], "o-", label=st)
     ax.plot(v, [r["wall_s"] for r in rows], "k--", label="wall (files to PLY)")

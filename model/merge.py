@@ -128,10 +128,12 @@ class MergeConfig:
 
 def prune_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
     """Drop near-transparent, low-confidence and non-finite Gaussians."""
-    keep = (g.opacities >= cfg.min_opacity) & (g.confidence >= cfg.min_confidence)
+    keep = (g.opacities >= cfg.min_opacity) & (g.confidence >= cfg.min_confidence)  # False for NaN too
+    if not bool(keep.all()):
+        g = g.index(keep)  # most pixels are transparent background: test finiteness on the rest only
     fields = torch.cat([g.means, g.scales, g.quats_wxyz, g.colors_rgb, g.opacities[:, None], g.confidence[:, None]], 1)
-    keep &= torch.isfinite(fields).all(-1)
-    return g if bool(keep.all()) else g.index(keep)
+    finite = torch.isfinite(fields).all(-1)
+    return g if bool(finite.all()) else g.index(finite)
 
 
 def effective_footprint(g: GaussianSet, cfg: MergeConfig) -> Tensor:
@@ -149,9 +151,10 @@ def base_levels(footprint: Tensor, cfg: MergeConfig) -> Tensor:
     return lvl.clamp(med - cfg.level_span, med + cfg.level_span)
 
 
-def thin_axes(g: GaussianSet) -> Tensor:
-    """[N, 3] each Gaussian's thinnest axis (its unoriented normal), unit."""
-    rot = quat_wxyz_to_matrix(g.quats_wxyz)  # [N, 3, 3]
+def thin_axes(g: GaussianSet, rot: Tensor | None = None) -> Tensor:
+    """[N, 3] each Gaussian's thinnest axis (its unoriented normal), unit. ``rot``: its rotation matrices, if
+    already computed."""
+    rot = quat_wxyz_to_matrix(g.quats_wxyz) if rot is None else rot  # [N, 3, 3]
     thin = torch.argmin(g.scales.abs(), dim=-1)
     return torch.gather(rot, 2, thin[:, None, None].expand(-1, 3, 1)).squeeze(-1)  # column of the thin axis
 
@@ -286,6 +289,11 @@ def _group_labels(
             continue
         cell_key = _cell_keys(means[idx], level)
         cell, order, starts = _group_by(cell_key)
+        if not cfg.split_by_normal and bool((lvl0[idx] == level).all()):
+            # every participant is at its own base level: fused by cell whatever the tests say
+            labels[idx] = next_label + cell
+            next_label += len(starts)
+            continue
         if cfg.split_by_normal:
             inv, order, starts = _group_by(cell * 3 + nbin[idx])
         else:
@@ -393,8 +401,9 @@ def _merge_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
     if len(g) > 0:
         fp = effective_footprint(g, cfg)
         lvl0 = base_levels(fp, cfg)
-        cov = g.covariances().double().numpy()
-        normals = thin_axes(g)
+        rot = quat_wxyz_to_matrix(g.quats_wxyz)
+        cov = (rot @ torch.diag_embed(g.scales**2) @ rot.transpose(-1, -2)).double().numpy()  # g.covariances()
+        normals = thin_axes(g, rot)
         labels = _group_labels(
             g.means.double().numpy(),
             cov,

@@ -235,10 +235,7 @@ class Reconstructor:
         carving = len(self.views) > 1 and self.carve_dilate_px is not None and (given or self.carve_estimated_poses)
         carved = self._carve(usable, out) if carving else usable
         timings["carve"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints)
-        timings["merge"] = time.perf_counter() - t0
-
+        gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints, timings)
         return self._result(out, gaussians, pixel_set, merged, timings)
 
     def _network_input(self, views: list[PreparedView]) -> torch.Tensor:
@@ -279,8 +276,7 @@ class Reconstructor:
         t0 = time.perf_counter()
         vi = pixel_set.view_index
         if not self.merge:  # the unmerged output of every view so far, as the joint path writes it
-            gaussians, _ = self._merge(self._trusted_only(pixel_set), progress, 0.0)
-            timings["merge"] = time.perf_counter() - t0
+            gaussians, _ = self._merge(self._trusted_only(pixel_set), progress, 0.0, timings)
             return self._result(out, gaussians, pixel_set, False, timings)
         progress("merge", 0.0)
         mcfg = MergeConfig(max_count=self.max_gaussians)
@@ -292,6 +288,8 @@ class Reconstructor:
             fresh = both.index(both.view_index >= start)
         elif self.consistency_footprints > 0:
             fresh = consistency_filter(fresh, self.consistency_footprints)
+        timings["consistency_filter"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         if self._merger is None:
             self._merger = IncrementalMerger(mcfg)
         gaussians = self._merger.add(fresh)
@@ -355,7 +353,11 @@ class Reconstructor:
         keep &= silhouette_keep(g.means.double().cpu().numpy(), T, K, fg, src, dilate_px=int(self.carve_dilate_px))
         return g.index(torch.from_numpy(keep))
 
-    def _merge(self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float) -> tuple[GaussianSet, bool]:
+    def _merge(self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float,
+               timings: dict[str, float]) -> tuple[GaussianSet, bool]:
+        """Prune + consistency filter (``timings["consistency_filter"]``), then merging (``timings["merge"]``);
+        with merging off or unavailable, the pruned pixel-aligned set (all of it in ``timings["merge"]``)."""
+        t0 = time.perf_counter()
         progress("merge", 0.0)
         try:
             from polysense.model.merge import MergeConfig, apply_budget, merge_gaussians
@@ -367,7 +369,10 @@ class Reconstructor:
             mcfg = MergeConfig(max_count=self.max_gaussians)
             pruned = prune_gaussians(pixel_set, mcfg)  # transparent background pixels first: the filter's kd-tree is the cost
             consistent = consistency_filter(pruned, consistency_footprints) if consistency_footprints > 0 else pruned
+            timings["consistency_filter"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
             g = merge_gaussians(consistent, mcfg)
+            timings["merge"] = time.perf_counter() - t0
             progress("merge", 1.0)
             return g, True
         g = pixel_set.index(pixel_set.opacities >= UNMERGED_MIN_OPACITY)
@@ -376,6 +381,7 @@ class Reconstructor:
                 g = apply_budget(g, self.max_gaussians)
             else:
                 g = g.index(torch.argsort(g.opacities * g.confidence, descending=True)[: self.max_gaussians])
+        timings["merge"] = time.perf_counter() - t0
         progress("merge", 1.0)
         return g, False
 

@@ -137,7 +137,7 @@ def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
     report = json.loads((tmp_path / "report.json").read_text())
     assert [a["view"] for a in report["alignment"]] == [0, 1, 2]
     assert all(0 <= v < 3 for v in report["views_left_out"])
-    assert {"carve", "merge", "align_views", "network"} <= set(report["timings_s"])
+    assert {"carve", "consistency_filter", "merge", "align_views", "network"} <= set(report["timings_s"])
 
 
 def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
