@@ -206,14 +206,38 @@ def sym3_eigvals_extremes(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q + 2.0 * p * np.cos(phi + 2.0 * math.pi / 3.0), q + 2.0 * p * np.cos(phi)
 
 
-def _packed_moments(means: np.ndarray, cov: np.ndarray, colors: np.ndarray, w: np.ndarray, fp: np.ndarray,
-                    normals: np.ndarray) -> np.ndarray:
-    """[N, 23] per-Gaussian weighted moments, summed per group in one call: w | w x (3) | w E[x x^T] (6) |
-    w c (3) | w c^2 (3) | w footprint | w n n^T (6)."""
-    second = cov + means[:, :, None] * means[:, None, :]  # E[x x^T] per Gaussian
-    nn = normals[:, :, None] * normals[:, None, :]  # n n^T (sign-free)
-    cols = [np.ones((len(w), 1)), means, _sym6(second), colors, colors**2, fp[:, None], _sym6(nn)]
-    return w[:, None] * np.concatenate(cols, 1)
+def _outer6(a: np.ndarray) -> np.ndarray:
+    """[N,3] vectors -> [N,6] the 6 entries of a a^T."""
+    return np.stack([a[:, i] * a[:, j] for i, j in _SYM6], -1)
+
+
+def _from_sym6(a: np.ndarray) -> np.ndarray:
+    """[N,6] -> [N,3,3] symmetric."""
+    m = np.empty((len(a), 3, 3))
+    for k, (i, j) in enumerate(_SYM6):
+        m[:, i, j] = m[:, j, i] = a[:, k]
+    return m
+
+
+# Columns of the packed per-Gaussian moments (:func:`_packed_moments`); all but the last are weighted by w.
+_W, _MU, _SECOND, _COLOR, _COLOR2, _FP, _NN, _OPACITY, _CONF = 0, slice(1, 4), slice(4, 10), slice(10, 13), slice(13, 16), 16, slice(17, 23), 23, 24
+
+
+def _packed_moments(g: GaussianSet, fp: np.ndarray, rot: Tensor, normals: Tensor) -> np.ndarray:
+    """[N, 25] per-Gaussian moments, so that one ``np.add.reduceat`` sums every statistic of a group (float64):
+    w | w x (3) | w E[x x^T] (6) | w c (3) | w c^2 (3) | w footprint | w n n^T (6) | w opacity | confidence,
+    with w = confidence (clamped above 0), n = ``normals`` (thinnest axes, a surfel's normal); ``rot``: the
+    Gaussians' rotation matrices."""
+    means = g.means.double().numpy()
+    w = g.confidence.double().clamp_min(_EPS_W).numpy()
+    R = rot.double().numpy()
+    s2 = g.scales.double().numpy() ** 2
+    cov6 = _sym6((R * s2[:, None, :]) @ R.transpose(0, 2, 1))  # R diag(s^2) R^T
+    normals = normals.double().numpy()
+    colors = g.colors_rgb.double().numpy()
+    cols = [np.ones((len(w), 1)), means, cov6 + _outer6(means), colors, colors**2, fp[:, None], _outer6(normals),
+            g.opacities.double().numpy()[:, None]]
+    return np.concatenate([w[:, None] * np.concatenate(cols, 1), g.confidence.double().numpy()[:, None]], 1)
 
 
 def _group_by(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -232,14 +256,14 @@ def _group_by(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _group_stats(rows: np.ndarray, order: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, ...]:
     """Per group of ``rows`` (packed moments of the members; groups given by :func:`_group_by`): thinnest-axis
     variance of the confidence-weighted total covariance, mean colour variance, mean footprint, normal spread
-    (1 - largest eigenvalue of the weighted mean n n^T), total weight."""
-    tot = np.add.reduceat(rows[order], starts, axis=0)
-    m = tot[:, 1:] / tot[:, :1]
-    mean, second, c_mean, c_sq, fp_mean, nn = m[:, 0:3], m[:, 3:9], m[:, 9:12], m[:, 12:15], m[:, 15], m[:, 16:22]
-    outer = np.stack([mean[:, i] * mean[:, j] for i, j in _SYM6], -1)
-    thin_var = np.maximum(sym3_eigvals_extremes(second - outer)[0], 0.0)
-    c_var = np.maximum(c_sq - c_mean**2, 0.0).mean(-1)
-    spread = 1.0 - sym3_eigvals_extremes(nn)[1]
+    (1 - largest eigenvalue of the weighted mean n n^T)."""
+    tot = np.add.reduceat(rows[order, :_CONF], starts, axis=0)
+    m = tot / tot[:, _W : _W + 1]
+    mean = m[:, _MU]
+    thin_var = np.maximum(sym3_eigvals_extremes(m[:, _SECOND] - _outer6(mean))[0], 0.0)
+    c_var = np.maximum(m[:, _COLOR2] - m[:, _COLOR] ** 2, 0.0).mean(-1)
+    spread = 1.0 - sym3_eigvals_extremes(m[:, _NN])[1]
+    fp_mean = m[:, _FP]
     return thin_var, c_var, fp_mean, spread
 
 
@@ -262,21 +286,16 @@ def _cell_keys(means: np.ndarray, level: int) -> np.ndarray:
 
 def _group_labels(
     means: np.ndarray,
-    cov: np.ndarray,
-    colors: np.ndarray,
-    w: np.ndarray,
-    fp: np.ndarray,
+    packed: np.ndarray,
     lvl0: np.ndarray,
     nbin: np.ndarray,
-    cfg: MergeConfig,
-    normals: np.ndarray,
     views: np.ndarray,
+    cfg: MergeConfig,
 ) -> np.ndarray:
     """[N] int64 label of the fused group each Gaussian ends in (step 3 of the module docstring); float64
-    numpy inputs."""
+    numpy inputs; ``packed``: :func:`_packed_moments`."""
     n = means.shape[0]
     labels = np.full(n, -1, np.int64)
-    packed = _packed_moments(means, cov, colors, w, fp, normals)
     view_key = np.maximum(views, -1) + 1  # queries (-1) are their own "view"
     n_view_keys = int(view_key.max()) + 1 if n else 1
     cross = cfg.cross_view_planarity_tol > 0 and n_view_keys > 1
@@ -321,9 +340,9 @@ def _group_labels(
     return labels
 
 
-def _fuse_groups(g: GaussianSet, labels: np.ndarray, fp: np.ndarray, cov64: np.ndarray) -> GaussianSet:
-    """Moment-matched fusion of the Gaussians sharing a label (step 4 of the module docstring); ``fp``: the
-    effective footprints [N], ``cov64``: the members' covariances [N,3,3] (float64 numpy)."""
+def _fuse_groups(g: GaussianSet, labels: np.ndarray, packed: np.ndarray) -> GaussianSet:
+    """Moment-matched fusion of the Gaussians sharing a label (step 4 of the module docstring); ``packed``: the
+    members' :func:`_packed_moments`."""
     inv, order, starts = _group_by(labels)
     counts = np.diff(np.append(starts, len(labels)))
     multi = counts[inv] > 1
@@ -333,33 +352,25 @@ def _fuse_groups(g: GaussianSet, labels: np.ndarray, fp: np.ndarray, cov64: np.n
     # groups of two or more, in label order: members sorted by group, group starts among them
     order_m = order[multi[order]]
     starts_m = np.flatnonzero(np.r_[True, inv[order_m][1:] != inv[order_m][:-1]])
-    w = np.maximum(g.confidence.double().numpy()[order_m], _EPS_W)
-    mu = g.means.double().numpy()[order_m]
+    tot = np.add.reduceat(packed[order_m], starts_m, axis=0)
+    m = tot[:, :_CONF] / tot[:, _W : _W + 1]
+    mean = m[:, _MU]
+    scales, quats = _covariance_to_scales_quats(_from_sym6(m[:, _SECOND] - _outer6(mean)))
     vi = g.view_index.numpy()[order_m]
     is_px = vi >= 0
-    second = cov64[order_m] + mu[:, :, None] * mu[:, None, :]
-    cols = [np.ones((len(w), 1)), mu, second.reshape(-1, 9), g.colors_rgb.double().numpy()[order_m],
-            g.opacities.double().numpy()[order_m, None], fp[order_m, None]]
-    tot = np.add.reduceat(w[:, None] * np.concatenate(cols, 1), starts_m, axis=0)
-    m = tot[:, 1:] / tot[:, :1]
-    mean, colors, opac, footprint = m[:, 0:3], m[:, 12:15], m[:, 15], m[:, 16]
-    cov = m[:, 3:12].reshape(-1, 3, 3) - mean[:, :, None] * mean[:, None, :]
-    scales, quats = _covariance_to_scales_quats(0.5 * (cov + cov.transpose(0, 2, 1)))
-    conf = np.add.reduceat(g.confidence.double().numpy()[order_m], starts_m)
     n_px = np.add.reduceat(is_px.astype(np.int64), starts_m)
-    big = np.iinfo(np.int64).max
-    view_index = np.minimum.reduceat(np.where(is_px, vi, big), starts_m)
+    view_index = np.minimum.reduceat(np.where(is_px, vi, np.iinfo(np.int64).max), starts_m)
     view_index = np.where(n_px > 0, view_index, -1)  # -1: a group made only of queries
-    footprint = np.where(n_px > 0, footprint, 0.0)
+    footprint = np.where(n_px > 0, m[:, _FP], 0.0)
     dtype = g.means.dtype
     t = lambda a, dt=dtype: torch.from_numpy(np.ascontiguousarray(a)).to(dt)  # noqa: E731
     fused = GaussianSet(
         means=t(mean),
         quats_wxyz=t(quats),
         scales=t(scales),
-        opacities=t(np.clip(opac, 1e-6, 1 - 1e-6)),
-        colors_rgb=t(np.clip(colors, 0.0, 1.0)),
-        confidence=t(conf, g.confidence.dtype),
+        opacities=t(np.clip(m[:, _OPACITY], 1e-6, 1 - 1e-6)),
+        colors_rgb=t(np.clip(m[:, _COLOR], 0.0, 1.0)),
+        confidence=t(tot[:, _CONF], g.confidence.dtype),
         view_index=t(view_index, torch.long),
         footprint=t(footprint, g.footprint.dtype),
     )
@@ -402,21 +413,11 @@ def _merge_gaussians(g: GaussianSet, cfg: MergeConfig) -> GaussianSet:
         fp = effective_footprint(g, cfg)
         lvl0 = base_levels(fp, cfg)
         rot = quat_wxyz_to_matrix(g.quats_wxyz)
-        cov = (rot @ torch.diag_embed(g.scales**2) @ rot.transpose(-1, -2)).double().numpy()  # g.covariances()
         normals = thin_axes(g, rot)
-        labels = _group_labels(
-            g.means.double().numpy(),
-            cov,
-            g.colors_rgb.double().numpy(),
-            g.confidence.double().clamp_min(_EPS_W).numpy(),
-            fp.double().numpy(),
-            lvl0.numpy(),
-            torch.argmax(normals.abs(), dim=-1).numpy(),  # normal_bins
-            cfg,
-            normals.double().numpy(),
-            g.view_index.numpy(),
-        )
-        g = _fuse_groups(g, labels, fp.double().numpy(), cov)
+        packed = _packed_moments(g, fp.double().numpy(), rot, normals)
+        nbin = torch.argmax(normals.abs(), dim=-1).numpy()
+        labels = _group_labels(g.means.double().numpy(), packed, lvl0.numpy(), nbin, g.view_index.numpy(), cfg)
+        g = _fuse_groups(g, labels, packed)
     if passthrough is not None and len(passthrough) > 0:
         g = GaussianSet.cat([g, passthrough])
     return apply_budget(g, cfg.max_count).to(device)
