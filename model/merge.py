@@ -220,7 +220,8 @@ def _from_sym6(a: np.ndarray) -> np.ndarray:
 
 
 # Columns of the packed per-Gaussian moments (:func:`_packed_moments`); all but the last are weighted by w.
-_W, _MU, _SECOND, _COLOR, _COLOR2, _FP, _NN, _OPACITY, _CONF = 0, slice(1, 4), slice(4, 10), slice(10, 13), slice(13, 16), 16, slice(17, 23), 23, 24
+_W, _MU, _SECOND, _COLOR, _COLOR2 = 0, slice(1, 4), slice(4, 10), slice(10, 13), slice(13, 16)
+_FP, _NN, _OPACITY, _CONF = 16, slice(17, 23), 23, 24
 
 
 def _packed_moments(g: GaussianSet, fp: np.ndarray, rot: Tensor, normals: Tensor) -> np.ndarray:
@@ -241,8 +242,8 @@ def _packed_moments(g: GaussianSet, fp: np.ndarray, rot: Tensor, normals: Tensor
 
 
 def _group_by(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Group equal keys: (inverse [M] in 0..G-1, ascending key order, the order [M] that sorts by group,
-    each group's start in that order [G])."""
+    """Group equal keys, groups numbered in ascending key order: (each key's group [M] in 0..G-1, the order [M]
+    that sorts the keys by group, each group's start in that order [G])."""
     order = np.argsort(keys, kind="stable")
     sk = keys[order]
     first = np.empty(len(sk), bool)
@@ -325,7 +326,7 @@ def _group_labels(
             # Step 3's cross-view rule: every view's members pass on their own (colour included) and the whole
             # group is within cross_view_planarity_tol footprints of a plane; colour is not compared across
             # views (view-dependent shading of one surface).
-            sub, s_order, s_starts = _group_by(inv * n_view_keys + view_key[idx])
+            _, s_order, s_starts = _group_by(inv * n_view_keys + view_key[idx])
             sub_ok = _planar_ok(*_group_stats(rows, s_order, s_starts), cfg)
             sub_group = inv[s_order[s_starts]]
             all_sub_ok = np.ones(n_groups, bool)
