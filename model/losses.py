@@ -19,7 +19,11 @@ Terms (weights in :class:`LossConfig`):
 * ``colour``: L1 of pixel colours on foreground and of query colours against the nearest coloured GT pixel
   point of *all* the object's views (weighted by the opacity target);
 * ``scale``: log-L1 of the pixel Gaussians' in-plane sigmas to 0.7 x the GT pixel footprint (depth / focal px);
-* ``pixel_opacity``: BCE of the pixel opacity against GT coverage.
+* ``pixel_opacity``: BCE of the pixel opacity against GT coverage;
+* ``render`` (optional, weight 0 by default): the query Gaussians and a subsample of the foreground pixel
+  Gaussians (moved into view 0's frame with the GT poses) are splatted into every input view with its GT
+  camera at ``render_size`` px (model/gaussian_render.py, pure torch); L1 of the premultiplied colour against
+  GT alpha x GT colour, plus L1 of the rendered alpha against GT alpha (both at that size).
 """
 
 from __future__ import annotations
@@ -51,6 +55,13 @@ class LossConfig:
     """Foreground pixel points per item entering the Chamfer term (random subsample)."""
     opacity_tau: float = 0.03
     """Distance (object units) at which a query Gaussian's opacity target falls to 1/e."""
+    render: float = 0.0
+    """Weight of the optional rendering loss (0 = off). On the CPU it is costly: the `cpu` preset's step went from
+    about 0.5 s to 2 s with it (batch 4, one thread, render_size 32)."""
+    render_size: int = 32
+    """Side (px) at which the rendering loss splats and compares (the GT images are area-downsampled)."""
+    render_pixel_gaussians: int = 1024
+    """Foreground pixel Gaussians per item drawn with the queries in the rendering loss (random subsample)."""
     rotation_loss: str = "geodesic"
     """"geodesic": the angle (radians); "chordal": ||R - R*||_F^2 / 8 (smooth everywhere, no blow-up near 180 deg)."""
 
@@ -160,10 +171,50 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     log_err = (torch.log(out.pixel_scales[..., :2]) - torch.log(target_sigma)[..., None]).abs().mean(-1)  # in-plane sigmas (a surfel's third is derived)
     terms["scale"] = (log_err * validf).sum() / n_valid
 
-    total = sum(getattr(cfg, k) * terms[k] for k in
-                ("point", "normal", "fg", "pixel_opacity", "camera", "chamfer", "query_opacity", "colour", "scale"))
-    terms["total"] = total
+    names = ["point", "normal", "fg", "pixel_opacity", "camera", "chamfer", "query_opacity", "colour", "scale"]
+    if cfg.render > 0:
+        terms["render"] = render_loss(out, batch, pix_cam0_gt_pose, cfg, generator)
+        names.append("render")
+    terms["total"] = sum(getattr(cfg, k) * terms[k] for k in names)
     return terms
+
+
+def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Tensor, cfg: LossConfig,
+                generator: torch.Generator | None = None) -> Tensor:
+    """The optional rendering term (module docstring): mean over items and input views."""
+    from polysense.model.gaussian_render import covariances_from_scales_quats, render_gaussians
+
+    b, v, H, W = out.fg_logit.shape
+    S = cfg.render_size
+    gt_T = batch["cam0_from_cam"]
+    R_gt = gt_T[..., :3, :3]
+    fg_small = F.interpolate(batch["fg"].reshape(b * v, 1, H, W), size=(S, S), mode="area").reshape(b, v, S, S)
+    rgb_small = F.interpolate((batch["rgb"] * batch["fg"][..., None]).reshape(b * v, H, W, 3).permute(0, 3, 1, 2),
+                              size=(S, S), mode="area").permute(0, 2, 3, 1).reshape(b, v, S, S, 3)  # premultiplied
+    cov_own = covariances_from_scales_quats(out.pixel_scales, out.pixel_quats_own_wxyz)  # [B, V, H, W, 3, 3]
+    cov0 = R_gt[:, :, None, None] @ cov_own @ R_gt[:, :, None, None].transpose(-1, -2)
+    opac = out.pixel_opacity * out.fg_prob
+    losses = []
+    for i in range(b):
+        sel = (batch["valid"][i] & (batch["fg"][i] > 0.5)).reshape(-1).nonzero().squeeze(1)
+        if len(sel) > cfg.render_pixel_gaussians:
+            sel = sel[torch.randperm(len(sel), generator=generator, device=sel.device)[: cfg.render_pixel_gaussians]]
+        means = torch.cat([out.query_means[i], pix_cam0_gt_pose[i].reshape(-1, 3)[sel]], 0)
+        cov = torch.cat([covariances_from_scales_quats(out.query_scales[i], out.query_quats_wxyz[i]),
+                         cov0[i].reshape(-1, 3, 3)[sel]], 0)
+        colors = torch.cat([out.query_rgb[i], out.pixel_rgb[i].reshape(-1, 3)[sel]], 0)
+        opacities = torch.cat([out.query_opacity[i], opac[i].reshape(-1)[sel]], 0)
+        for j in range(v):
+            f = batch["focal_frac"][i, j] * S
+            K = torch.stack([torch.stack([f, f * 0, f * 0 + S / 2]), torch.stack([f * 0, f, f * 0 + S / 2]),
+                             torch.tensor([0.0, 0.0, 1.0], dtype=f.dtype, device=f.device)])
+            Rt = R_gt[i, j].transpose(0, 1)
+            cam_from_cam0 = torch.eye(4, dtype=Rt.dtype, device=Rt.device)
+            cam_from_cam0[:3, :3] = Rt
+            cam_from_cam0[:3, 3] = -Rt @ gt_T[i, j, :3, 3]
+            rgb, acc = render_gaussians(means, cov, colors, opacities, cam_from_cam0, K, S, S)
+            losses.append((rgb - rgb_small[i, j]).abs().mean() + (acc - fg_small[i, j]).abs().mean())
+    return torch.stack(losses).mean()
 
 
 def own_frame_targets(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
