@@ -56,8 +56,8 @@ class LossConfig:
     opacity_tau: float = 0.03
     """Distance (object units) at which a query Gaussian's opacity target falls to 1/e."""
     render: float = 0.0
-    """Weight of the optional rendering loss (0 = off). On the CPU it is costly: the `cpu` preset's step went from
-    about 0.5 s to 2 s with it (batch 4, one thread, render_size 32)."""
+    """Weight of the optional rendering loss (0 = off). On the CPU it is costly: the `cpu` preset's step took
+    1.58 s with it against 0.64 s without (batch 4, one thread each, render_size 32; docs/model_training.md)."""
     render_size: int = 32
     """Side (px) at which the rendering loss splats and compares (the GT images are area-downsampled)."""
     render_pixel_gaussians: int = 1024
