@@ -22,7 +22,6 @@ import dataclasses
 
 import torch
 from polysense.generator import frames
-from polysense.model.gaussians import quat_wxyz_to_matrix
 from torch import Tensor
 
 
@@ -38,16 +37,11 @@ class RenderConfig:
     """Per-Gaussian opacity at a pixel is clamped to this (keeps the transmittance gradient finite)."""
 
 
-def covariances_from_scales_quats(scales: Tensor, quats_wxyz: Tensor) -> Tensor:
-    """[N,3] sigmas and [N,4] quaternions -> [N,3,3] covariances R diag(s^2) R^T."""
-    R = quat_wxyz_to_matrix(quats_wxyz)
-    return R @ torch.diag_embed(scales**2) @ R.transpose(-1, -2)
-
-
-def _project(means_w: Tensor, cov_w: Tensor, cam_from_world: Tensor, K_px: Tensor, cfg: RenderConfig):
+def _project(means_w: Tensor, cov_w: Tensor, world_from_cam: Tensor, K_px: Tensor, cfg: RenderConfig):
     """Camera-frame depth [N], 2D means [N,2] (px), 2D covariances [N,2,2] and the mask of drawable Gaussians."""
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-    p = means_w @ R.T + t
+    R_wc, t_wc = world_from_cam[:3, :3], world_from_cam[:3, 3]
+    R = R_wc.T  # cam_from_world rotation
+    p = (means_w - t_wc) @ R_wc  # R^T (x - t): world -> camera
     z = p[:, 2]
     ok = z > cfg.near
     zs = torch.where(ok, z, torch.ones_like(z))
@@ -61,16 +55,16 @@ def _project(means_w: Tensor, cov_w: Tensor, cam_from_world: Tensor, K_px: Tenso
     return z, mu, cov2, ok
 
 
-def render_gaussians(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: Tensor, cam_from_world: Tensor,
+def render_gaussians(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: Tensor, world_from_cam: Tensor,
                      K_px: Tensor, width: int, height: int, background: Tensor | None = None,
                      cfg: RenderConfig | None = None) -> tuple[Tensor, Tensor]:
     """Render Gaussians (world frame ``means_w`` [N,3], ``cov_w`` [N,3,3], ``colors`` [N,3], ``opacities`` [N])
-    into a camera (``cam_from_world`` [4,4] OpenCV, ``K_px`` [3,3]): (rgb [H,W,3], alpha [H,W]), differentiable
+    into a camera (``world_from_cam`` [4,4] OpenCV, the dataset's convention; ``K_px`` [3,3]): (rgb [H,W,3], alpha [H,W]), differentiable
     in every input. ``background`` [3] (default black) fills what the Gaussians leave transparent."""
     cfg = cfg or RenderConfig()
     dtype, dev = means_w.dtype, means_w.device
     bg = torch.zeros(3, dtype=dtype, device=dev) if background is None else background.to(dev, dtype)
-    z, mu, cov2, ok = _project(means_w, cov_w, cam_from_world.to(dev, dtype), K_px.to(dev, dtype), cfg)
+    z, mu, cov2, ok = _project(means_w, cov_w, world_from_cam.to(dev, dtype), K_px.to(dev, dtype), cfg)
     if not bool(ok.any()):
         return bg.expand(height, width, 3).clone(), torch.zeros(height, width, dtype=dtype, device=dev)
     idx = torch.nonzero(ok).squeeze(1)
@@ -94,13 +88,13 @@ def render_gaussians(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: 
 
 
 def render_gaussians_reference(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: Tensor,
-                               cam_from_world: Tensor, K_px: Tensor, width: int, height: int,
+                               world_from_cam: Tensor, K_px: Tensor, width: int, height: int,
                                background: Tensor | None = None, cfg: RenderConfig | None = None) -> tuple[Tensor, Tensor]:
     """Per-pixel, per-Gaussian loop twin of :func:`render_gaussians` (same model; for tests, tiny sizes)."""
     cfg = cfg or RenderConfig()
     dtype = means_w.dtype
     bg = torch.zeros(3, dtype=dtype) if background is None else background.to(dtype)
-    z, mu, cov2, ok = _project(means_w, cov_w, cam_from_world.to(dtype), K_px.to(dtype), cfg)
+    z, mu, cov2, ok = _project(means_w, cov_w, world_from_cam.to(dtype), K_px.to(dtype), cfg)
     order = [int(i) for i in torch.argsort(z) if bool(ok[i])]
     rgb = torch.zeros(height, width, 3, dtype=dtype)
     acc = torch.zeros(height, width, dtype=dtype)

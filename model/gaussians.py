@@ -26,6 +26,12 @@ def quat_wxyz_to_matrix(q: Tensor) -> Tensor:
     ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
 
 
+def covariances_from_scales_quats(scales: Tensor, quats_wxyz: Tensor) -> Tensor:
+    """Sigmas [..., 3] and quaternions [..., 4] -> covariances [..., 3, 3] R diag(s^2) R^T."""
+    R = quat_wxyz_to_matrix(quats_wxyz)
+    return R @ torch.diag_embed(scales**2) @ R.transpose(-1, -2)
+
+
 @dataclasses.dataclass
 class GaussianSet:
     means: Tensor  # [N, 3] position, first-view camera frame
@@ -72,5 +78,4 @@ class GaussianSet:
 
     def covariances(self) -> Tensor:
         """[N, 3, 3] covariance R diag(s^2) R^T."""
-        R = quat_wxyz_to_matrix(self.quats_wxyz)
-        return R @ torch.diag_embed(self.scales**2) @ R.transpose(-1, -2)
+        return covariances_from_scales_quats(self.scales, self.quats_wxyz)

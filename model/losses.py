@@ -182,7 +182,8 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
 def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Tensor, cfg: LossConfig,
                 generator: torch.Generator | None = None) -> Tensor:
     """The optional rendering term (module docstring): mean over items and input views."""
-    from polysense.model.gaussian_render import covariances_from_scales_quats, render_gaussians
+    from polysense.model.gaussian_render import render_gaussians
+    from polysense.model.gaussians import covariances_from_scales_quats
 
     b, v, H, W = out.fg_logit.shape
     S = cfg.render_size
@@ -205,14 +206,11 @@ def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Te
         colors = torch.cat([out.query_rgb[i], out.pixel_rgb[i].reshape(-1, 3)[sel]], 0)
         opacities = torch.cat([out.query_opacity[i], opac[i].reshape(-1)[sel]], 0)
         for j in range(v):
-            f = batch["focal_frac"][i, j] * S
-            K = torch.stack([torch.stack([f, f * 0, f * 0 + S / 2]), torch.stack([f * 0, f, f * 0 + S / 2]),
-                             torch.tensor([0.0, 0.0, 1.0], dtype=f.dtype, device=f.device)])
-            Rt = R_gt[i, j].transpose(0, 1)
-            cam_from_cam0 = torch.eye(4, dtype=Rt.dtype, device=Rt.device)
-            cam_from_cam0[:3, :3] = Rt
-            cam_from_cam0[:3, 3] = -Rt @ gt_T[i, j, :3, 3]
-            rgb, acc = render_gaussians(means, cov, colors, opacities, cam_from_cam0, K, S, S)
+            K = torch.zeros(3, 3, dtype=means.dtype, device=means.device)  # GT intrinsics at the render size
+            K[0, 0] = K[1, 1] = batch["focal_frac"][i, j] * S
+            K[0, 2] = K[1, 2] = S / 2
+            K[2, 2] = 1.0
+            rgb, acc = render_gaussians(means, cov, colors, opacities, gt_T[i, j], K, S, S)  # world = view 0
             losses.append((rgb - rgb_small[i, j]).abs().mean() + (acc - fg_small[i, j]).abs().mean())
     return torch.stack(losses).mean()
 

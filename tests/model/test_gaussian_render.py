@@ -8,12 +8,8 @@ import numpy as np
 import pytest
 import torch
 from polysense.generator import frames
-from polysense.model.gaussian_render import (
-    RenderConfig,
-    covariances_from_scales_quats,
-    render_gaussians,
-    render_gaussians_reference,
-)
+from polysense.model.gaussian_render import RenderConfig, render_gaussians, render_gaussians_reference
+from polysense.model.gaussians import covariances_from_scales_quats
 
 
 def _camera(width: int, height: int, f: float = 20.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -92,3 +88,19 @@ def test_nothing_in_front_gives_background():
     rgb, acc = render_gaussians(means, torch.eye(3, dtype=torch.float64)[None], torch.ones(1, 3, dtype=torch.float64),
                                 torch.ones(1, dtype=torch.float64) * 0.9, T, K, 4, 4, bg)
     assert torch.all(acc == 0) and torch.allclose(rgb, bg.expand(4, 4, 3))
+
+
+def test_posed_camera_follows_the_frames_conventions():
+    """A camera looking at the origin from (2, 1, 1) (world_from_cam from generator/frames.py): the rendered
+    peak of a small Gaussian sits where frames.project_points_cv puts its centre, and the twin agrees."""
+    wfc = frames.look_at_world_from_cam_cv(np.array([2.0, 1.0, 1.0]), np.zeros(3))
+    centre = np.array([[0.1, -0.05, 0.08]])
+    K = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    uv = frames.project_points_cv(frames.transform_points(frames.invert_rigid(wfc), centre), K)[0]
+    t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+    args = (t(centre), torch.eye(3, dtype=torch.float64)[None] * 0.01**2, torch.ones(1, 3, dtype=torch.float64),
+            t([0.9]), t(wfc), t(K), 32, 24)
+    _, acc = render_gaussians(*args)
+    row, col = np.unravel_index(int(acc.argmax()), acc.shape)
+    assert abs(col + 0.5 - uv[0]) <= 0.5 and abs(row + 0.5 - uv[1]) <= 0.5, (row, col, uv)
+    torch.testing.assert_close(acc, render_gaussians_reference(*args)[1], rtol=1e-9, atol=1e-12)
