@@ -22,7 +22,7 @@ Terms (weights in :class:`LossConfig`):
 * ``pixel_opacity``: BCE of the pixel opacity against GT coverage;
 * ``render`` (optional, weight 0 by default): the query Gaussians and a subsample of the foreground pixel
   Gaussians (moved into view 0's frame with the GT poses) are splatted into every input view with its GT
-  camera at ``render_size`` px (model/gaussian_render.py, pure torch); L1 of the premultiplied colour against
+  camera at ``render_size`` px (model/gaussian_render.py: pure torch, or gsplat on CUDA); L1 of the premultiplied colour against
   GT alpha x GT colour, plus L1 of the rendered alpha against GT alpha (both at that size).
 """
 
@@ -62,6 +62,9 @@ class LossConfig:
     """Side (px) at which the rendering loss splats and compares (the GT images are area-downsampled)."""
     render_pixel_gaussians: int = 1024
     """Foreground pixel Gaussians per item drawn with the queries in the rendering loss (random subsample)."""
+    render_backend: str = "auto"
+    """Rasterizer of the rendering loss: ``torch`` (pure torch, any device), ``gsplat`` (CUDA) or ``auto`` (gsplat
+    on a CUDA device where it is installed, else torch); model/gaussian_render.py."""
     rotation_loss: str = "geodesic"
     """"geodesic": the angle (radians); "chordal": ||R - R*||_F^2 / 8 (smooth everywhere, no blow-up near 180 deg)."""
 
@@ -182,7 +185,7 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
 def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Tensor, cfg: LossConfig,
                 generator: torch.Generator | None = None) -> Tensor:
     """The optional rendering term (module docstring): mean over items and input views."""
-    from polysense.model.gaussian_render import render_gaussians
+    from polysense.model.gaussian_render import select_renderer
     from polysense.model.gaussians import covariances_from_scales_quats
 
     b, v, H, W = out.fg_logit.shape
@@ -195,6 +198,7 @@ def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Te
     cov_own = covariances_from_scales_quats(out.pixel_scales, out.pixel_quats_own_wxyz)  # [B, V, H, W, 3, 3]
     cov0 = R_gt[:, :, None, None] @ cov_own @ R_gt[:, :, None, None].transpose(-1, -2)
     opac = out.pixel_opacity * out.fg_prob
+    render_gaussians = select_renderer(cfg.render_backend, out.fg_logit.device)
     losses = []
     for i in range(b):
         sel = (batch["valid"][i] & (batch["fg"][i] > 0.5)).reshape(-1).nonzero().squeeze(1)
