@@ -39,6 +39,7 @@ import torch
 from polysense.generator import dataset_format, frames
 from polysense.generator.cameras import Camera
 from polysense.model import checkpoint as ckpt
+from polysense.model import known_poses
 from polysense.model.data import FIXED_BACKGROUND_RGB, resize_area
 from polysense.model.gaussians import GaussianSet
 from polysense.model.image_io import composite_on_background, load_image
@@ -169,20 +170,22 @@ class Reconstructor:
         return self.cfg
 
     def reconstruct(self, images: Sequence[ImageInput], progress: Progress | None = None,
-                    cam0_from_cam: np.ndarray | None = None) -> Result:
+                    cam0_from_cam: np.ndarray | None = None, pose_scale: float | None = 1.0) -> Result:
         """Reconstruct from these images (the first is the reference view); forgets earlier views.
 
-        ``cam0_from_cam`` [V,4,4] (optional): known relative poses (OpenCV, in the prediction's units, roughly
-        the dataset's since the model predicts absolute scale); they replace the network's poses and the
-        registration. The evaluation uses it for its ground-truth-pose upper bound (``--oracle-poses``)."""
+        ``cam0_from_cam`` [V,4,4] (optional): known relative poses (OpenCV; model/known_poses.py reads them
+        from a file); they replace the network's poses and the registration. The evaluation uses it for its
+        ground-truth-pose upper bound (``--oracle-poses``). ``pose_scale`` multiplies their translations:
+        1.0 when they are in the dataset's units (normalized objects, largest side 1: the model predicts at
+        that scale), None to fit it (:func:`polysense.model.known_poses.fit_translation_scale`)."""
         if len(images) == 0:
             raise ValueError("model/reconstruct.py: reconstruct needs at least one image")
         self.views = []
         self._own = self._poses = self._merger = None
-        return self.add_views(images, progress, cam0_from_cam)
+        return self.add_views(images, progress, cam0_from_cam, pose_scale)
 
     def add_views(self, images: Sequence[ImageInput], progress: Progress | None = None,
-                  cam0_from_cam: np.ndarray | None = None) -> Result:
+                  cam0_from_cam: np.ndarray | None = None, pose_scale: float | None = 1.0) -> Result:
         """Add views and return the updated reconstruction (view 0 stays the reference frame).
 
         The network attends jointly over all views, so it reruns on every view so far; merging then runs on
@@ -215,8 +218,13 @@ class Reconstructor:
             T = np.asarray(cam0_from_cam, np.float64)
             if T.shape != (len(self.views), 4, 4):
                 raise ValueError(f"model/reconstruct.py: cam0_from_cam must be [{len(self.views)}, 4, 4], got {T.shape}")
-            out = with_poses(out, torch.from_numpy(T)[None])
-            self.alignment_info = [{"view": i, "method": "given", "trusted": True} for i in range(len(self.views))]
+            t0 = time.perf_counter()
+            scale, disagreement = _pose_scale(out, T) if pose_scale is None else (float(pose_scale), None)
+            timings["pose_scale"] = time.perf_counter() - t0
+            out = with_poses(out, torch.from_numpy(known_poses.scale_translations(T, scale))[None])
+            self.alignment_info = [{"view": i, "method": "given", "trusted": True, "pose_scale": scale,
+                                    **({"silhouette_cost": disagreement} if disagreement is not None else {})}
+                                   for i in range(len(self.views))]
         elif self.align_views and len(self.views) > 1:
             t0 = time.perf_counter()
             progress("align_views", 0.0)
@@ -400,6 +408,21 @@ def _realign_views(out: ReconOutput, cfg=None, **incremental) -> tuple[ReconOutp
     return with_poses(out, torch.from_numpy(T_new)[None]), info
 
 
+def _pose_scale(out: ReconOutput, cam0_from_cam: np.ndarray) -> tuple[float, float]:
+    """Fitted translation scale of given poses (known_poses.fit_translation_scale on the predicted foreground
+    points, view 0's points + the query Gaussians as its reference, masks grown by 1 px as in registration)."""
+    from polysense.model.silhouette import dilate_masks
+    from polysense.model.view_alignment import AlignConfig
+
+    acfg = AlignConfig()
+    own = out.points_own[0].double().cpu().numpy()
+    fg = out.fg_prob[0].cpu().numpy() > acfg.fg_threshold
+    q_keep = out.query_opacity[0].cpu().numpy() >= acfg.query_min_opacity
+    reference = np.concatenate([own[0][fg[0]], out.query_means[0].double().cpu().numpy()[q_keep]])
+    return known_poses.fit_translation_scale(cam0_from_cam, [own[i][fg[i]] for i in range(len(own))], reference,
+                                             model_intrinsics(out), dilate_masks(fg, acfg.silhouette_dilate_px))
+
+
 def model_intrinsics(out: ReconOutput, item: int = 0) -> np.ndarray:
     """Predicted K [V, 3, 3] at the network's pixel grid (fx = fy = focal_frac x width, centred principal point)."""
     S = out.points_own.shape[-2]
@@ -427,8 +450,12 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
                       outputs: Sequence[str] = ("gaussians", "mesh", "cameras"), max_gaussians: int | None = None,
                       merge: bool = True, progress: Progress | None = None, device: str = "cpu",
                       reconstructor: Reconstructor | None = None, watertight_mesh: bool = False,
-                      consistency_footprints: float = 1.0) -> dict[str, str]:
-    """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included)."""
+                      consistency_footprints: float = 1.0, poses: str | os.PathLike | None = None,
+                      pose_scale: float | None = 1.0) -> dict[str, str]:
+    """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included).
+
+    ``poses``: a cameras.json / transforms.json with every image's pose (model/known_poses.py), used instead of
+    the registration; ``pose_scale`` multiplies its translations (None: fitted)."""
     unknown = set(outputs) - {"gaussians", "mesh", "cameras"}
     if unknown:
         raise ValueError(f"model/reconstruct.py: unknown outputs {sorted(unknown)}; expected gaussians, mesh, cameras")
@@ -443,10 +470,17 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     rec.merge, rec.max_gaussians, rec.consistency_footprints = merge, max_gaussians, consistency_footprints
     timings["load_model"] = time.perf_counter() - t0
     progress("load_model", 1.0)
-    result = rec.reconstruct([Path(p) for p in image_paths], progress)
+    world_from_cam = None if poses is None else known_poses.read_world_from_cam(poses, image_paths)
+    result = rec.reconstruct([Path(p) for p in image_paths], progress,
+                             None if world_from_cam is None else known_poses.relative_poses(world_from_cam), pose_scale)
     timings.update(result.timings_s)
     written: dict[str, str] = {}
     report_extra: dict = {}
+    if world_from_cam is not None:
+        report_extra["poses"] = {"file": str(poses), "pose_scale": rec.alignment_info[0]["pose_scale"],
+                                 "world_from_cam0": world_from_cam[0].tolist(),
+                                 "note": "outputs are in camera 0's OpenCV frame and the model's units: a point p "
+                                         "is world_from_cam0 @ (p / pose_scale) in the file's world"}
     if "gaussians" in outputs:
         t0 = time.perf_counter()
         progress("write_gaussians", 0.0)
@@ -457,7 +491,9 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
         t0 = time.perf_counter()
         files = {i: {"rgb": str(Path(p).resolve())} for i, p in enumerate(image_paths)}
         data = dataset_format.cameras_json(result.cameras, files, extra={
-            "world": "the first input camera's OpenCV frame (predicted cameras, pose-free)"})
+            "world": "the first input camera's OpenCV frame ("
+                     + ("given poses, translations x pose_scale" if world_from_cam is not None else "predicted cameras, pose-free")
+                     + ")"})
         dataset_format.write_json_atomic(out_dir / "cameras.json", data)
         written["cameras"] = str(out_dir / "cameras.json")
         timings["write_cameras"] = time.perf_counter() - t0
@@ -503,7 +539,8 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
 
 
 def cli_main(argv: list[str] | None = None) -> int:
-    """``polysense reconstruct IMG [IMG ...] -o OUT [--checkpoint PATH] [--max-gaussians N] [--no-merge] [--progress-jsonl]``."""
+    """``polysense reconstruct IMG [IMG ...] -o OUT [--checkpoint PATH] [--poses FILE [--poses-scale S]] [--max-gaussians N]
+    [--no-merge] [--progress-jsonl]``."""
     ap = argparse.ArgumentParser(prog="polysense reconstruct", description="Reconstruct 3D Gaussians from 1..N images.")
     ap.add_argument("images", nargs="+", help="PNG / JPEG / EXR images; the first is the reference view")
     ap.add_argument("-o", "--out", required=True, help="output folder")
@@ -514,10 +551,21 @@ def cli_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--outputs", nargs="+", default=["gaussians", "mesh", "cameras"], choices=["gaussians", "mesh", "cameras"])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--watertight-mesh", action="store_true", help="close the TSDF mesh (space carving fill)")
+    ap.add_argument("--poses", default=None, help="known poses of the images: a polysense cameras.json or a nerfstudio "
+                    "transforms.json (images matched by path, then file name); replaces the registration")
+    ap.add_argument("--poses-scale", default="1", help="factor on the poses' translations: 1 (default) when they are "
+                    "in the dataset's units (normalized objects, largest side 1), a number for other units, or 'auto' "
+                    "(fitted to the predicted silhouettes; measured to cost F-score, see model/known_poses.py)")
     ap.add_argument("--consistency-footprints", type=float, default=1.0,
                     help="drop Gaussians of views >= 1 farther than this many pixel footprints from view 0's and the "
                          "query Gaussians before merging (0 keeps every view)")
     args = ap.parse_args(argv)
+    try:
+        pose_scale = None if args.poses_scale == "auto" else float(args.poses_scale)
+    except ValueError:
+        ap.error(f"--poses-scale: expected 'auto' or a number, got {args.poses_scale!r}")
+    if pose_scale is not None and not (np.isfinite(pose_scale) and pose_scale > 0):
+        ap.error(f"--poses-scale: must be positive, got {args.poses_scale}")
 
     def progress(stage: str, frac: float) -> None:
         if args.progress_jsonl:
@@ -527,7 +575,8 @@ def cli_main(argv: list[str] | None = None) -> int:
         written = reconstruct_files(args.images, args.out, args.checkpoint, tuple(args.outputs), args.max_gaussians,
                                     merge=not args.no_merge, progress=progress, device=args.device,
                                     watertight_mesh=args.watertight_mesh,
-                                    consistency_footprints=args.consistency_footprints)
+                                    consistency_footprints=args.consistency_footprints, poses=args.poses,
+                                    pose_scale=pose_scale)
     except (ValueError, FileNotFoundError) as exc:
         print(f"polysense reconstruct: error: {exc}", file=sys.stderr)
         if args.progress_jsonl:

@@ -188,3 +188,39 @@ def test_bench_add_views_times_both_modes(setup, tmp_path):
     rows = bench_add_views(model, 3, 32, tmp_path)
     assert [r["views_after"] for r in rows] == [2, 3]
     assert all(r["joint_s"] > 0 and r["incremental_s"] > 0 for r in rows)
+
+
+def test_known_poses_replace_registration(setup, tmp_path, capsys):
+    """--poses: the file's poses (relative to view 0) are the written cameras; the scale is reported."""
+    from polysense.generator import dataset_format
+    from polysense.model import known_poses
+
+    root, path = setup
+    obj = root / "fake-box-000"
+    imgs = [str(obj / "rgb" / f"{i:04d}.png") for i in (2, 0, 1)]
+    rc = cli_main([*imgs, "-o", str(tmp_path / "out"), "--checkpoint", str(path), "--outputs", "gaussians", "cameras",
+                   "--poses", str(obj / "cameras.json"), "--poses-scale", "1"])
+    assert rc == 0
+    cams, _ = dataset_format.read_cameras(obj)
+    want = known_poses.relative_poses(np.stack([cams[i].world_from_cam for i in (2, 0, 1)]))
+    got = json.loads((tmp_path / "out" / "cameras.json").read_text())
+    np.testing.assert_allclose([v["world_from_cam"] for v in got["views"]], want, atol=1e-5)
+    assert "given poses" in got["world"]
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["poses"]["pose_scale"] == 1.0 and "align_views" not in report["timings_s"]
+    assert [a["method"] for a in report["alignment"]] == ["given"] * 3
+    np.testing.assert_allclose(report["poses"]["world_from_cam0"], cams[2].world_from_cam, atol=1e-9)
+    # fitted scale: positive and finite (the tiny untrained model predicts no useful silhouettes)
+    cams, files = dataset_format.read_cameras(obj)  # the same poses as nerfstudio transforms.json
+    ns = dataset_format.transforms_json(cams, {i: {"rgb": str(obj / f["rgb"])} for i, f in enumerate(files)})
+    dataset_format.write_json_atomic(tmp_path / "transforms.json", ns)
+    reconstruct_files(imgs, tmp_path / "auto", path, outputs=("gaussians",), poses=tmp_path / "transforms.json",
+                      pose_scale=None)
+    s = json.loads((tmp_path / "auto" / "report.json").read_text())["poses"]["pose_scale"]
+    assert np.isfinite(s) and s > 0
+    capsys.readouterr()
+    assert cli_main([*imgs, "-o", str(tmp_path / "bad"), "--checkpoint", str(path),
+                     "--poses", str(obj / "meta.json")]) == 2
+    assert "meta.json: neither a polysense cameras.json" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main([*imgs, "-o", str(tmp_path / "bad"), "--poses", str(obj / "cameras.json"), "--poses-scale", "-1"])
