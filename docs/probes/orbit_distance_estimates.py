@@ -1,9 +1,9 @@
 """Probe: how well each view's camera distance to the object centre is estimated from one-view predictions
 (4 views per data/eval object, true distance from the GT pose). Prints mean / median error per estimator."""
-import sys, warnings; warnings.filterwarnings("ignore")
+import warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.generator import dataset_format, frames
+from polysense.generator import dataset_format
 from polysense.model import evaluate as E, reconstruct as R
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
