@@ -42,6 +42,10 @@ class PolysenseSettings(bpy.types.PropertyGroup):
     out_cameras: bpy.props.BoolProperty(name="Cameras", default=True)
     max_gaussians: bpy.props.IntProperty(name="Gaussian Budget", default=0, min=0, description="Maximum number of Gaussians (0: model default)")
     merge: bpy.props.BoolProperty(name="Merge Views", default=True, description="Fuse Gaussians seen from several views")
+    poses_file: bpy.props.StringProperty(
+        name="Known Poses", subtype="FILE_PATH",
+        description="Optional cameras.json / transforms.json with the images' poses (replaces the model's registration)",
+    )
 
 
 class PolysenseJobState(bpy.types.PropertyGroup):
@@ -101,6 +105,7 @@ def _prepare(context):
         outputs=_selected_outputs(settings),
         max_gaussians=settings.max_gaussians or None,
         merge=settings.merge,
+        poses=bpy.path.abspath(settings.poses_file) if settings.poses_file else None,
     )
     images = _image_paths(settings, out_dir)
     python = bpy.path.abspath(prefs.python_path) if prefs and prefs.python_path else ""
@@ -330,6 +335,7 @@ class POLYSENSE_PT_reconstruct(bpy.types.Panel):
             row.prop(settings, f"out_{kind}", toggle=True)
         layout.prop(settings, "max_gaussians")
         layout.prop(settings, "merge")
+        layout.prop(settings, "poses_file")
         if job.running:
             layout.progress(factor=job.progress, type="BAR", text=f"{job.status} (Esc to cancel)")
         else:

@@ -5,7 +5,7 @@ No bpy here: this runs on a worker thread (``invoke``) or inline (``execute``). 
 steps (in-process: inside the model's progress callback; subprocess: the child is terminated).
 
 External Python contract: ``python -m polysense.model.reconstruct IMG... -o OUT [--checkpoint P]
-[--max-gaussians N] [--no-merge] --progress-jsonl`` prints one JSON object per line,
+[--max-gaussians N] [--no-merge] [--poses FILE] --progress-jsonl`` prints one JSON object per line,
 ``{"stage": str, "progress": float}``, and finally ``{"done": true, "outputs": {...}}``.
 """
 
@@ -42,6 +42,9 @@ class ReconstructOptions:
     """Gaussian budget; None uses the model's default."""
     merge: bool = True
     """Merge Gaussians across views."""
+    poses: str | None = None
+    """Known poses of the images (a polysense cameras.json or a nerfstudio transforms.json, in the dataset's
+    units): they replace the model's registration. None: pose-free."""
 
 
 def in_process_available() -> tuple[bool, str]:
@@ -72,6 +75,8 @@ def validate_inputs(image_paths: Sequence[str | os.PathLike], options: Reconstru
         out.append(str(path.resolve()))
     if options.checkpoint and not Path(options.checkpoint).is_file():
         raise ReconstructError(f"checkpoint not found: {options.checkpoint}")
+    if options.poses and not Path(options.poses).is_file():
+        raise ReconstructError(f"poses file not found: {options.poses}")
     bad = [o for o in options.outputs if o not in OUTPUT_KINDS]
     if bad or not options.outputs:
         raise ReconstructError(f"outputs must be a non-empty subset of {OUTPUT_KINDS}, got {options.outputs}")
@@ -96,6 +101,7 @@ def run_in_process(
             reconstruct_files(
                 list(image_paths), out_dir, checkpoint=options.checkpoint, outputs=tuple(options.outputs),
                 max_gaussians=options.max_gaussians, merge=options.merge, progress=on_progress,
+                poses=options.poses or None,
             )
         )  # fmt: skip
     except ReconstructError:
@@ -113,6 +119,8 @@ def external_command(python: str, image_paths: Sequence[str], out_dir: str | os.
         cmd += ["--max-gaussians", str(int(options.max_gaussians))]
     if not options.merge:
         cmd.append("--no-merge")
+    if options.poses:
+        cmd += ["--poses", options.poses]
     cmd += ["--outputs", *options.outputs]
     return cmd
 

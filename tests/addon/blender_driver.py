@@ -285,7 +285,8 @@ def check_reconstruct_failures(zip_path, image_path, no_torch_python):
 
 
 def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *images):
-    """The Reconstruct operator end to end: in Blender's Python, then through the external Python."""
+    """The Reconstruct operator end to end: in Blender's Python, then through the external Python, then in
+    Blender's Python with the render script's camera poses (transforms.json beside the images)."""
     install(zip_path)
     scene = bpy.context.scene
     s = scene.polysense
@@ -295,8 +296,9 @@ def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *imag
     s.max_gaussians = 20000
     prefs = bpy.context.preferences.addons[MODULE].preferences
     stats = []
-    for mode in ("in_process", "external"):
+    for mode in ("in_process", "external", "in_process_known_poses"):
         s.output_dir = os.path.join(out_root, mode)
+        s.poses_file = os.path.join(os.path.dirname(images[0]), "transforms.json") if "known_poses" in mode else ""
         prefs.force_external = mode == "external"
         prefs.python_path = external_python if mode == "external" else ""
         names_before = {c.name for c in scene.collection.children}
@@ -321,6 +323,10 @@ def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *imag
         dist = np.linalg.norm(np.median(pos, 0) - cam0)
         assert np.abs(cam0).max() < 1e-5, f"first camera should sit at the reconstruction origin, got {cam0}"
         assert 1e-3 < extent.max() < 100 and 1e-3 < dist < 100, (extent, dist)
+        with open(os.path.join(s.output_dir, "report.json")) as f:
+            report = json.load(f)
+        methods = {a["method"] for a in report["alignment"][1:]}
+        assert (methods == {"given"}) == ("known_poses" in mode), methods
         stats.append({"mode": mode, "gaussians": n, "faces": len(meshes[0].data.polygons) if meshes else 0,
                       "cameras": len(cams)})  # fmt: skip
     print("E2E_JSON", json.dumps(stats))

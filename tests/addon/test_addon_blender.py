@@ -185,7 +185,7 @@ def test_reconstruct_operator_end_to_end(tmp_path, ext_zip):
     out = run_check(tmp_path, "reconstruct_e2e", ext_zip, tmp_path / "recon", checkpoint, sys.executable, *images,
                     timeout=900)  # fmt: skip
     stats = json.loads(out.split("E2E_JSON ", 1)[1].splitlines()[0])
-    assert [s["mode"] for s in stats] == ["in_process", "external"]
+    assert [s["mode"] for s in stats] == ["in_process", "external", "in_process_known_poses"]
     assert all(s["cameras"] == len(images) for s in stats)
 
 
@@ -231,11 +231,17 @@ world.node_tree.nodes["Background"].inputs["Color"].default_value = (1, 1, 1, 1)
 scene.render.engine = "CYCLES"; scene.cycles.samples = 8; scene.cycles.device = "CPU"
 scene.render.resolution_x = scene.render.resolution_y = 64
 scene.view_settings.view_transform = "Standard"
+frames = []
 for i, az in enumerate((0.0, 0.6)):
     cam.location = (2.5 * math.sin(az), -2.5 * math.cos(az), 0.6)
     cam.rotation_euler = (math.radians(80), 0, az)
     scene.render.filepath = f"{out}/input_{i}.png"
     bpy.ops.render.render(write_still=True)
+    bpy.context.view_layer.update()
+    frames.append({"file_path": f"input_{i}.png", "transform_matrix": [list(r) for r in cam.matrix_world]})
+import json
+with open(f"{out}/transforms.json", "w") as f:  # Blender cameras are OpenGL camera-to-world, as nerfstudio's
+    json.dump({"frames": frames}, f)
 """
 
 

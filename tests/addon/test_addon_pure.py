@@ -43,6 +43,9 @@ def test_external_command_and_progress_parsing():
     assert cmd[cmd.index("--checkpoint") + 1] == "/w.safetensors"
     assert cmd[cmd.index("--max-gaussians") + 1] == "5000"
     assert cmd[cmd.index("--outputs") + 1 :] == ["gaussians", "cameras"]
+    assert "--poses" not in cmd
+    posed = rr.external_command("/py", ["/a.png"], "/out", rr.ReconstructOptions(poses="/cams.json"))
+    assert posed[posed.index("--poses") + 1] == "/cams.json"
     assert rr.parse_progress_line('{"stage": "encode", "progress": 0.5}\n') == {"stage": "encode", "progress": 0.5}
     assert rr.parse_progress_line("loading weights...") is None
     assert rr.parse_progress_line("{broken") is None
@@ -58,6 +61,8 @@ def test_validate_inputs_errors(tmp_path):
         rr.validate_inputs([tmp_path / "nope.png"], rr.ReconstructOptions())
     with pytest.raises(rr.ReconstructError, match="checkpoint not found"):
         rr.validate_inputs([img], rr.ReconstructOptions(checkpoint=str(tmp_path / "w.safetensors")))
+    with pytest.raises(rr.ReconstructError, match="poses file not found"):
+        rr.validate_inputs([img], rr.ReconstructOptions(poses=str(tmp_path / "cameras.json")))
     with pytest.raises(rr.ReconstructError, match="outputs"):
         rr.validate_inputs([img], rr.ReconstructOptions(outputs=("points",)))
 
