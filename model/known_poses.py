@@ -18,7 +18,8 @@ views are carved against each other's silhouettes, and every added view adds sur
   log grid. It is a fallback, and a measured one (shipped checkpoint, 27 data/eval objects, ground-truth
   poses): it recovers the same factor whatever the file's unit (the fit on poses scaled by 3.7 matched the
   unscaled fit within 3 % on 12 objects), but lands at 0.86-0.98 of the true factor, because the predicted
-  silhouettes and depths are themselves a few per cent off. A 3D residual criterion lands at 0.80-0.95, so the
+  silhouettes and depths are themselves a few per cent off. A 3D residual criterion lands at 0.80-0.95
+  (docs/probes/known_poses_residual_scale.py), so the
   bias is in the predictions, not the criterion. F@0.05 at 1 / 2 / 4 / 8 views was
   0.658 / 0.628 / 0.624 / 0.662 with it, against 0.658 / 0.641 / 0.688 / 0.713 at the true factor.
 
