@@ -81,7 +81,15 @@ def world_from_cam_mitsuba_to_cv(world_from_cam_mitsuba: np.ndarray) -> np.ndarr
 
 
 def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (rotation + translation) 4x4 transform [...,4,4]."""
+    """Inverse of a rigid (rotation + translation) 4x4 transform [...,4,4]. A torch tensor stays a tensor (same
+    dtype and device, differentiable); anything else becomes float64 numpy. (This module imports no torch.)"""
+    if hasattr(a_from_b, "detach"):  # torch.Tensor
+        rot_t = a_from_b[..., :3, :3].transpose(-1, -2)
+        out = a_from_b.new_zeros(a_from_b.shape)
+        out[..., :3, :3] = rot_t
+        out[..., :3, 3] = -(rot_t @ a_from_b[..., :3, 3:4])[..., 0]
+        out[..., 3, 3] = 1.0
+        return out
     a_from_b = np.asarray(a_from_b, dtype=np.float64)
     rot = a_from_b[..., :3, :3]
     t = a_from_b[..., :3, 3]

@@ -138,10 +138,7 @@ def render_gaussians_gsplat(means_w: Tensor, cov_w: Tensor, colors: Tensor, opac
     if means_w.device.type != "cuda":
         raise ValueError(f"render_gaussians_gsplat needs CUDA tensors, got {means_w.device}; use render_gaussians")
     f32 = {"dtype": torch.float32, "device": means_w.device}
-    T = world_from_cam.to(**f32)
-    R_cw = T[:3, :3].T
-    cam_from_world = torch.cat([torch.cat([R_cw, -(R_cw @ T[:3, 3])[:, None]], 1),
-                                torch.tensor([[0.0, 0.0, 0.0, 1.0]], **f32)], 0)  # gsplat's viewmat
+    cam_from_world = frames.invert_rigid(world_from_cam.to(**f32))  # gsplat's viewmat
     bg = torch.zeros(3, **f32) if background is None else background.to(**f32)
     rgb, alpha, _ = rasterization(means_w.float(), None, None, opacities.float(), colors.float(), cam_from_world[None],
                                   K_px.to(**f32)[None], width, height, near_plane=cfg.near, eps2d=cfg.dilation_px2,

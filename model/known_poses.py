@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from polysense.generator import frames
-from polysense.model.silhouette import inside_silhouette
+from polysense.model.view_alignment import silhouette_cost
 
 
 def _frames_of(path: Path, data: object) -> list[tuple[str, np.ndarray]]:
@@ -110,16 +110,11 @@ def scale_translations(cam0_from_cam: np.ndarray, scale: float) -> np.ndarray:
 
 def silhouette_disagreement(cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray,
                             K_px: np.ndarray, masks: np.ndarray) -> float:
-    """Mean over views i >= 1 of: the fraction of view i's points [N_i,3] (own frame) outside view 0's silhouette,
-    and of ``reference`` [M,3] (view 0's frame: its points and the query Gaussians) outside view i's."""
-    costs = []
-    for i in range(1, len(cam0_from_cam)):
-        if len(points_own[i]) == 0:
-            continue
-        out_0 = 1.0 - inside_silhouette(frames.transform_points(cam0_from_cam[i], points_own[i]), np.eye(4), K_px[0],
-                                        masks[0]).mean()
-        out_i = 1.0 - inside_silhouette(reference, cam0_from_cam[i], K_px[i], masks[i]).mean()
-        costs.append(0.5 * (out_0 + out_i))
+    """Mean over views i >= 1 of the registration's silhouette cost (view_alignment.silhouette_cost): the fraction
+    of view i's points [N_i,3] (own frame) outside view 0's silhouette, and of ``reference`` [M,3] (view 0's
+    frame: its points and the query Gaussians) outside view i's."""
+    costs = [silhouette_cost(cam0_from_cam[i], points_own[i], reference, K_px[i], K_px[0], masks[i], masks[0])
+             for i in range(1, len(cam0_from_cam)) if len(points_own[i])]
     return float(np.mean(costs)) if costs else 0.0
 
 

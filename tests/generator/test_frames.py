@@ -50,6 +50,16 @@ def test_invert_rigid(rng):
     assert np.allclose(frames.invert_rigid(T) @ T, np.eye(4))
 
 
+def test_invert_rigid_keeps_torch_tensors(rng):
+    torch = pytest.importorskip("torch")
+    T = torch.tensor(np.stack([random_rigid(rng), random_rigid(rng)]), requires_grad=True)
+    inv = frames.invert_rigid(T)
+    assert isinstance(inv, torch.Tensor) and inv.dtype == T.dtype
+    np.testing.assert_allclose(inv.detach().numpy(), frames.invert_rigid(T.detach().numpy()), atol=1e-12)
+    inv[..., :3, 3].sum().backward()
+    assert T.grad is not None and torch.isfinite(T.grad).all()
+
+
 def test_depth_backprojection_round_trip(rng):
     K = frames.K_from_fov(0.9, 20, 10)
     depth = rng.uniform(1, 3, size=(10, 20))
