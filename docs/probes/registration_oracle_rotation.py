@@ -3,10 +3,10 @@ ground-truth rotation of cam0_from_cam_i; the translation still comes from the p
 shipped centre estimate, then the registration's ICP + pattern search ("free"), or a translation-only grid
 search scored by the same objective with the rotation held fixed ("fixed")). The poses then go through the
 shipped fusion, either as registered poses (consistency filter, "filter") or as given poses (silhouette
-carving, "carve"). Prints F@0.05 at 1 / 2 / 4 / 8 views and the share of views registered within 0.03 / 0.05.
-The "lookat" modes add the capture's look-at prior (the object
-centre on both optical axes, view 0's distance from its median predicted depth + 0.264) and search only view
-i's distance (0.70-1.45 x view 0's, 1 % steps), by the silhouette term ("lookat") or with the residual
+carving, "carve"). Prints F@0.05 at 1 / 2 / 4 / 8 views and the share of multi-view runs whose mean
+symmetry-blind registration error is below 0.03 / 0.05.
+The "lookat" modes add the capture's look-at prior (the object centre on both optical axes, view 0's distance
+from its median predicted depth + 0.264) and search only view i's distance (0.70-1.45 x view 0's, 1 % steps), by the silhouette term ("lookat") or with the residual
 ("lookat_comb").
 "lookat_el" keeps only the two views' true elevations (not the rotation) and searches the azimuth difference
 (5 deg) with the distance, scored by silhouette + residual.
