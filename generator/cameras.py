@@ -66,9 +66,7 @@ class CameraConfig:
 
 
 def _spherical_eye(radius: float, elevation_rad: float, azimuth_rad: float) -> np.ndarray:
-    return radius * np.array(
-        [math.cos(elevation_rad) * math.cos(azimuth_rad), math.cos(elevation_rad) * math.sin(azimuth_rad), math.sin(elevation_rad)]
-    )
+    return frames.orbit_eye_world(radius, elevation_rad, azimuth_rad)
 
 
 def hammersley_directions(n: int) -> np.ndarray:

@@ -141,6 +141,20 @@ def look_at_world_from_cam_cv(
     return out
 
 
+def orbit_eye_world(radius: float, elevation_rad: float, azimuth_rad: float) -> np.ndarray:
+    """Camera centre [3] of an orbit view of an object at the origin: world +Z up, azimuth from +X towards +Y,
+    elevation above the XY plane (the generator's camera samplers)."""
+    ce = np.cos(elevation_rad)
+    return radius * np.array([ce * np.cos(azimuth_rad), ce * np.sin(azimuth_rad), np.sin(elevation_rad)])
+
+
+def orbit_angles_from_eye_world(eye_world: np.ndarray) -> tuple[float, float, float]:
+    """(azimuth_rad, elevation_rad, radius) of a camera centre, the inverse of :func:`orbit_eye_world`."""
+    x, y, z = np.asarray(eye_world, np.float64)
+    r = float(np.sqrt(x * x + y * y + z * z))
+    return float(np.arctan2(y, x)), float(np.arcsin(np.clip(z / max(r, 1e-12), -1.0, 1.0))), r
+
+
 # --- intrinsics -------------------------------------------------------------------------------
 
 

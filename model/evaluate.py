@@ -76,6 +76,10 @@ class EvalConfig:
     """Registration option: views whose silhouette disagreement exceeds this are left out."""
     incremental: bool = False
     """Reconstructor option: views run through the network one at a time (constant cost per added view)."""
+    azimuth_checkpoint: Path | None = None
+    """Reconstructor option: the two-view azimuth classifier for registration (model/relative_azimuth.py)."""
+    azimuth_top_bins: int = 2
+    """Reconstructor option: azimuth bins per view searched with the classifier."""
     oracle_poses: bool = False
     """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
     bound that separates what the per-view geometry and the fusion can do from pose estimation."""
@@ -347,7 +351,8 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
 
         reconstructor = Reconstructor(cfg.checkpoint, device=cfg.device, consistency_footprints=cfg.consistency_footprints,
                                       carve_dilate_px=cfg.carve_dilate_px, carve_estimated_poses=cfg.carve_estimated_poses,
-                                      incremental=cfg.incremental, align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost))
+                                      incremental=cfg.incremental, align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
+                                      azimuth_checkpoint=cfg.azimuth_checkpoint, azimuth_top_bins=cfg.azimuth_top_bins)
     rec = reconstructor
     records = []
     for d in objs:

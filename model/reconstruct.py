@@ -70,6 +70,7 @@ class PreparedView:
     pad_top: int
     side: int  # padded square side in original pixels
     source: str  # file path or "<array i>"
+    azimuth_image: np.ndarray | None = None  # [A, A, 3] the same at the azimuth classifier's source size
 
 
 @dataclasses.dataclass
@@ -91,8 +92,9 @@ class Result:
     output: ReconOutput
 
 
-def prepare_view(img: ImageInput, size: int, index: int = 0) -> PreparedView:
-    """Load/composite/pad/resize one image (path, [H,W,3|4] array in [0,1], or (rgb, alpha))."""
+def prepare_view(img: ImageInput, size: int, index: int = 0, azimuth_size: int | None = None) -> PreparedView:
+    """Load/composite/pad/resize one image (path, [H,W,3|4] array in [0,1], or (rgb, alpha)); with
+    ``azimuth_size`` also a copy at that size for the azimuth classifier."""
     if isinstance(img, (str, os.PathLike)):
         rgb, alpha = load_image(img)
         source = str(img)
@@ -115,7 +117,8 @@ def prepare_view(img: ImageInput, size: int, index: int = 0) -> PreparedView:
     canvas = np.empty((side, side, 3), np.float32)
     canvas[:] = np.asarray(FIXED_BACKGROUND_RGB, np.float32)
     canvas[top:top + h, left:left + w] = rgb
-    return PreparedView(resize_area(canvas, size), w, h, left, top, side, source)
+    return PreparedView(resize_area(canvas, size), w, h, left, top, side, source,
+                        None if azimuth_size is None else resize_area(canvas, azimuth_size))
 
 
 class Reconstructor:
@@ -125,7 +128,8 @@ class Reconstructor:
                  merge: bool = True, max_gaussians: int | None = None,
                  model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 1.0,
                  carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False,
-                 incremental: bool = False) -> None:
+                 incremental: bool = False, azimuth_checkpoint: str | os.PathLike | None = None,
+                 azimuth_top_bins: int = 2) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -152,6 +156,15 @@ class Reconstructor:
         surface), with ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
         docs/fusion_sweep.sh)."""
         self.carve_estimated_poses = carve_estimated_poses
+        self.azimuth_model = None
+        """Two-view azimuth classifier (model/relative_azimuth.py): when loaded, registration searches look-at
+        poses with its synchronized azimuths (``azimuth_top_bins`` best bins per view) and elevations instead
+        of the orbit grid (view_alignment.lookat_search)."""
+        if azimuth_checkpoint is not None:
+            from polysense.model.relative_azimuth import load_azimuth_model
+
+            self.azimuth_model = load_azimuth_model(azimuth_checkpoint)
+        self.azimuth_top_bins = azimuth_top_bins
         self.incremental = incremental
         """Views run through the network one at a time (each a single-view input; view 0's pass gives the
         query Gaussians), so :meth:`add_views` costs only the new views: network, registration of the new
@@ -198,7 +211,8 @@ class Reconstructor:
         progress("load_images", 0.0)
         start = len(self.views)
         for i, img in enumerate(images):
-            self.views.append(prepare_view(img, self.cfg.image_size, start + i))
+            self.views.append(prepare_view(img, self.cfg.image_size, start + i, None if self.azimuth_model is None
+                                           else self.azimuth_model.cfg.source_px))
             progress("load_images", (i + 1) / len(images))
         timings["load_images"] = time.perf_counter() - t0
         if self.incremental:
@@ -228,7 +242,8 @@ class Reconstructor:
         elif self.align_views and len(self.views) > 1:
             t0 = time.perf_counter()
             progress("align_views", 0.0)
-            out, self.alignment_info = _realign_views(out, self.align_config)
+            hyp = self._rotation_hypotheses(timings)
+            out, self.alignment_info = _realign_views(out, self.align_config, rotation_hypotheses=hyp)
             timings["align_views"] = time.perf_counter() - t0
             progress("align_views", 1.0)
 
@@ -270,7 +285,8 @@ class Reconstructor:
         if v > 1 and self.align_views:  # own's poses are the identity (concat_views): the network-pose hypothesis
             prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
             out, info = _realign_views(own, self.align_config, start=max(start, 1), fixed_poses=prev,
-                                       fixed_trusted=self._trusted(v), view_seed=0)
+                                       fixed_trusted=self._trusted(v), view_seed=0,
+                                       rotation_hypotheses=self._rotation_hypotheses(timings))
         else:
             out, info = own, [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
         self._poses = out.cam0_from_cam[0].double().cpu().numpy()
@@ -326,6 +342,20 @@ class Reconstructor:
             colors_rgb=np.stack([v.image for v in self.views]).astype(np.float32),
             merged=merged, timings_s=timings, output=out, view_trusted=self._trusted(len(self.views)),
         )
+
+    def _rotation_hypotheses(self, timings: dict[str, float]) -> list[list[np.ndarray]] | None:
+        """Per view the azimuth classifier's cam0_from_cam rotations (synchronized over all views so far), or
+        None without a classifier; times itself as ``azimuth``."""
+        if self.azimuth_model is None or len(self.views) < 2:
+            return None
+        from polysense.model import relative_azimuth as ra
+
+        t0 = time.perf_counter()
+        rgb = torch.from_numpy(np.stack([v.azimuth_image for v in self.views])).permute(0, 3, 1, 2).float()
+        logp, sin_el = ra.pair_log_probs(self.azimuth_model, rgb)
+        hyp = ra.view_hypotheses(logp, sin_el, self.azimuth_top_bins, np.random.default_rng(0))
+        timings["azimuth"] = time.perf_counter() - t0
+        return hyp
 
     def _trusted_only(self, g: GaussianSet) -> GaussianSet:
         """``g`` without the Gaussians of views registration could not place (query Gaussians stay)."""
@@ -451,11 +481,12 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
                       merge: bool = True, progress: Progress | None = None, device: str = "cpu",
                       reconstructor: Reconstructor | None = None, watertight_mesh: bool = False,
                       consistency_footprints: float = 1.0, poses: str | os.PathLike | None = None,
-                      pose_scale: float | None = 1.0) -> dict[str, str]:
+                      pose_scale: float | None = 1.0, azimuth_checkpoint: str | os.PathLike | None = None) -> dict[str, str]:
     """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included).
 
     ``poses``: a cameras.json / transforms.json with every image's pose (model/known_poses.py), used instead of
-    the registration; ``pose_scale`` multiplies its translations (None: fitted)."""
+    the registration; ``pose_scale`` multiplies its translations (None: fitted). ``azimuth_checkpoint``: a
+    relative-azimuth classifier (``polysense train-azimuth``) whose rotations the registration searches."""
     unknown = set(outputs) - {"gaussians", "mesh", "cameras"}
     if unknown:
         raise ValueError(f"model/reconstruct.py: unknown outputs {sorted(unknown)}; expected gaussians, mesh, cameras")
@@ -466,7 +497,8 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     t_all = time.perf_counter()
     t0 = time.perf_counter()
     progress("load_model", 0.0)
-    rec = reconstructor or Reconstructor(checkpoint, device=device, merge=merge, max_gaussians=max_gaussians)
+    rec = reconstructor or Reconstructor(checkpoint, device=device, merge=merge, max_gaussians=max_gaussians,
+                                         azimuth_checkpoint=azimuth_checkpoint)
     rec.merge, rec.max_gaussians, rec.consistency_footprints = merge, max_gaussians, consistency_footprints
     timings["load_model"] = time.perf_counter() - t0
     progress("load_model", 1.0)
@@ -540,7 +572,7 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
 
 def cli_main(argv: list[str] | None = None) -> int:
     """``polysense reconstruct IMG [IMG ...] -o OUT [--checkpoint PATH] [--poses FILE [--poses-scale S]] [--max-gaussians N]
-    [--no-merge] [--progress-jsonl]``."""
+    [--no-merge] [--progress-jsonl] [--azimuth-checkpoint PATH]``."""
     ap = argparse.ArgumentParser(prog="polysense reconstruct", description="Reconstruct 3D Gaussians from 1..N images.")
     ap.add_argument("images", nargs="+", help="PNG / JPEG / EXR images; the first is the reference view")
     ap.add_argument("-o", "--out", required=True, help="output folder")
@@ -559,6 +591,9 @@ def cli_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--consistency-footprints", type=float, default=1.0,
                     help="drop Gaussians of views >= 1 farther than this many pixel footprints from view 0's and the "
                          "query Gaussians before merging (0 keeps every view)")
+    ap.add_argument("--azimuth-checkpoint", default=None,
+                    help="a two-view relative-azimuth classifier (polysense train-azimuth; not shipped, opt-in): the "
+                         "registration searches look-at poses at its synchronized azimuths instead of free ICP")
     args = ap.parse_args(argv)
     try:
         pose_scale = None if args.poses_scale == "auto" else float(args.poses_scale)
@@ -576,7 +611,7 @@ def cli_main(argv: list[str] | None = None) -> int:
                                     merge=not args.no_merge, progress=progress, device=args.device,
                                     watertight_mesh=args.watertight_mesh,
                                     consistency_footprints=args.consistency_footprints, poses=args.poses,
-                                    pose_scale=pose_scale)
+                                    pose_scale=pose_scale, azimuth_checkpoint=args.azimuth_checkpoint)
     except (ValueError, FileNotFoundError) as exc:
         print(f"polysense reconstruct: error: {exc}", file=sys.stderr)
         if args.progress_jsonl:

@@ -41,6 +41,22 @@ def inside_silhouette(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: 
     return out
 
 
+def inside_silhouette_many(points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Bool [P, N]: :func:`inside_silhouette` for P poses at once. ``points_src`` [N,3] in any frame,
+    ``cam_from_src`` [P,4,4] the view's camera from that frame (pinhole ``K_px`` without skew)."""
+    T = np.asarray(cam_from_src, np.float64)
+    q = np.einsum("pij,nj->pni", T[:, :3, :3], np.asarray(points_src, np.float64)) + T[:, None, :3, 3]
+    z = q[..., 2]
+    zz = np.where(z > 1e-9, z, 1.0)
+    col = np.floor(K_px[0, 0] * q[..., 0] / zz + K_px[0, 2]).astype(np.int64)
+    row = np.floor(K_px[1, 1] * q[..., 1] / zz + K_px[1, 2]).astype(np.int64)
+    H, W = fg.shape
+    ok = (z > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    out = np.zeros(z.shape, bool)
+    out[ok] = fg[row[ok], col[ok]]
+    return out
+
+
 def inside_silhouette_reference(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
     """Slow twin of :func:`inside_silhouette` (one point at a time, explicit matrix inverse)."""
     cam_from_cam0 = np.linalg.inv(cam0_from_cam)
