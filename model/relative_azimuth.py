@@ -47,9 +47,9 @@ class AzimuthConfig:
     """Azimuth-difference classes over 360 deg."""
     width: int = 48
     """Channels of the first convolution block (then 2x, 4x, 4x)."""
-    crop_px: int = 64
+    crop_px: int = 48
     """Side of the object-centred crop the network reads."""
-    source_px: int = 128
+    source_px: int = 64
     """Inputs are box-resized to this square before cropping (the crop's source detail)."""
     margin: float = 1.25
     """Crop side / foreground box side at inference (training draws 1.1-1.4)."""

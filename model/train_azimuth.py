@@ -48,7 +48,8 @@ class TrainAzimuthConfig:
     """Held-out dataset scored after every epoch (every object in it); None to skip."""
     out: Path = Path("runs/azimuth/azimuth.safetensors")
     """Weights (.safetensors; the JSON config beside it)."""
-    epochs: int = 6
+    epochs: int = 3
+    """The defaults are the measured run of docs/model_training.md (64² renders, 48² crops, 3 epochs)."""
     batch_size: int = 64
     lr: float = 2e-3
     weight_decay: float = 0.05
