@@ -65,10 +65,6 @@ class CameraConfig:
     """Elevations used by the rings sampler; views are split evenly across them."""
 
 
-def _spherical_eye(radius: float, elevation_rad: float, azimuth_rad: float) -> np.ndarray:
-    return frames.orbit_eye_world(radius, elevation_rad, azimuth_rad)
-
-
 def hammersley_directions(n: int) -> np.ndarray:
     """n unit vectors [n,3] on the sphere from the Hammersley sequence (deterministic)."""
     i = np.arange(n)
@@ -98,7 +94,7 @@ def sample_cameras(cfg: CameraConfig, rng: np.random.Generator) -> list[Camera]:
             # Uniform in solid angle between the two elevations.
             s_lo, s_hi = math.sin(math.radians(cfg.elevation_min_deg)), math.sin(math.radians(cfg.elevation_max_deg))
             elev = math.asin(rng.uniform(s_lo, s_hi))
-            eyes.append(_spherical_eye(radius, elev, rng.uniform(0, 2 * math.pi)))
+            eyes.append(frames.orbit_eye_world(radius, elev, rng.uniform(0, 2 * math.pi)))
     elif cfg.sampler == "rings":
         radius = 0.5 * (cfg.radius_min + cfg.radius_max)
         start = rng.uniform(0, 2 * math.pi)
@@ -106,7 +102,7 @@ def sample_cameras(cfg: CameraConfig, rng: np.random.Generator) -> list[Camera]:
         for i in range(cfg.views):
             elev = math.radians(cfg.ring_elevations_deg[i % n_rings])
             k, per_ring = i // n_rings, math.ceil(cfg.views / n_rings)
-            eyes.append(_spherical_eye(radius, elev, start + 2 * math.pi * k / per_ring))
+            eyes.append(frames.orbit_eye_world(radius, elev, start + 2 * math.pi * k / per_ring))
     elif cfg.sampler == "sphere":
         radius = 0.5 * (cfg.radius_min + cfg.radius_max)
         dirs = hammersley_directions(cfg.views)

@@ -23,38 +23,42 @@ from polysense.generator import frames
 from scipy import ndimage
 
 
-def project_to_pixels(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integer pixel (col, row) [N] and z [N] of points [N,3] in one view (cam0_from_cam [4,4], K [3,3])."""
-    p = frames.transform_points(frames.invert_rigid(cam0_from_cam), points_cam0)
-    z = p[:, 2]
-    uv = frames.project_points_cv(np.where((z > 1e-9)[:, None], p, [0.0, 0.0, 1.0]), K_px)  # behind: any pixel, z says
-    return np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64), z
+def _pixels_of_cam_points(points_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer pixel (col, row) and z of camera-frame points [..., 3] (points behind the camera: any pixel, z says)."""
+    flat = points_cam.reshape(-1, 3)
+    uv = frames.project_points_cv(np.where((flat[:, 2] > 1e-9)[:, None], flat, [0.0, 0.0, 1.0]), K_px)
+    shape = points_cam.shape[:-1]
+    return (np.floor(uv[:, 0]).astype(np.int64).reshape(shape), np.floor(uv[:, 1]).astype(np.int64).reshape(shape),
+            points_cam[..., 2])
 
 
-def inside_silhouette(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
-    """Bool [N]: the point is in front of the camera and lands on a foreground pixel of ``fg`` [H,W]."""
-    H, W = fg.shape
-    col, row, z = project_to_pixels(np.asarray(points_cam0, np.float64), cam0_from_cam, K_px)
-    ok = (z > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    out = np.zeros(len(col), bool)
-    out[ok] = fg[row[ok], col[ok]]
-    return out
-
-
-def inside_silhouette_many(points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
-    """Bool [P, N]: :func:`inside_silhouette` for P poses at once. ``points_src`` [N,3] in any frame,
-    ``cam_from_src`` [P,4,4] the view's camera from that frame (pinhole ``K_px`` without skew)."""
-    T = np.asarray(cam_from_src, np.float64)
-    q = np.einsum("pij,nj->pni", T[:, :3, :3], np.asarray(points_src, np.float64)) + T[:, None, :3, 3]
-    z = q[..., 2]
-    zz = np.where(z > 1e-9, z, 1.0)
-    col = np.floor(K_px[0, 0] * q[..., 0] / zz + K_px[0, 2]).astype(np.int64)
-    row = np.floor(K_px[1, 1] * q[..., 1] / zz + K_px[1, 2]).astype(np.int64)
+def _on_mask(points_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Bool [...]: camera-frame points [..., 3] in front of the camera that land on a foreground pixel of fg [H,W]."""
+    col, row, z = _pixels_of_cam_points(points_cam, K_px)
     H, W = fg.shape
     ok = (z > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
     out = np.zeros(z.shape, bool)
     out[ok] = fg[row[ok], col[ok]]
     return out
+
+
+def project_to_pixels(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer pixel (col, row) [N] and z [N] of points [N,3] in one view (cam0_from_cam [4,4], K [3,3])."""
+    return _pixels_of_cam_points(frames.transform_points(frames.invert_rigid(cam0_from_cam), points_cam0), K_px)
+
+
+def inside_silhouette(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Bool [N]: the point is in front of the camera and lands on a foreground pixel of ``fg`` [H,W]."""
+    p = frames.transform_points(frames.invert_rigid(cam0_from_cam), np.asarray(points_cam0, np.float64))
+    return _on_mask(p, K_px, fg)
+
+
+def inside_silhouette_many(points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Bool [P, N]: :func:`inside_silhouette` for P poses at once. ``points_src`` [N,3] in any frame,
+    ``cam_from_src`` [P,4,4] the view's camera from that frame."""
+    T = np.asarray(cam_from_src, np.float64)
+    q = np.einsum("pij,nj->pni", T[:, :3, :3], np.asarray(points_src, np.float64)) + T[:, None, :3, 3]
+    return _on_mask(q, K_px, fg)
 
 
 def inside_silhouette_reference(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
