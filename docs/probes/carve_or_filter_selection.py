@@ -21,6 +21,7 @@ def main() -> None:
     f05 = lambda d: {(r["uid"], r["views"]): r["merged"]["fscore@0.05"]  # noqa: E731
                      for r in json.load(open(f"{d}/eval.json"))["records"]}
     c, f = f05(carve_dir), f05(filter_dir)
+    family = {r["uid"]: r["family"] for r in json.load(open(f"{carve_dir}/eval.json"))["records"]}
     keep0: dict[str, list[float]] = {}
     for r in json.load(open(veto_path)):
         keep0.setdefault(r["uid"], []).append(r["keep0"])
@@ -28,6 +29,10 @@ def main() -> None:
     print("views", views)
     for name, pick in (("carve", lambda k: c[k]), ("filter", lambda k: f[k]), ("oracle max", lambda k: max(c[k], f[k]))):
         print(f"{name:>10}: " + " / ".join(f"{np.mean([pick(k) for k in c if k[1] == v]):.3f}" for v in views))
+    for fam in sorted(set(family.values())):
+        for name, table in (("carve", c), ("filter", f)):
+            print(f"{fam:>10} {name:>6}: " + " / ".join(
+                f"{np.mean([table[k] for k in table if k[1] == v and family[k[0]] == fam]):.3f}" for v in views))
     for tau in (0.85, 0.9, 0.95, 0.97, 0.99):
         def pick(k, tau=tau):
             score = np.mean(keep0[k[0]][: k[1] - 1]) if k[1] > 1 else 1.0

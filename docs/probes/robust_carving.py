@@ -59,8 +59,13 @@ def main() -> None:
                                    carve_estimated_poses=True, consistency_footprints=args.consistency_footprints)
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():
-        print(k, " ".join(f"{m}={row[m] if row[m] is None else round(row[m], 3)}" for m in ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05",
-                                                        "count_merged", "reg_err")))
+        rs = [r for r in s["records"] if str(r["views"]) == k]
+        extra = {"precision@0.05": np.mean([r["merged"]["precision@0.05"] for r in rs]),
+                 "recall@0.05": np.mean([r["merged"]["recall@0.05"] for r in rs]),
+                 "alignment_scale": np.mean([r["alignment_scale"] for r in rs])}
+        print(k, " ".join(f"{m}={row[m] if row[m] is None else round(row[m], 3)}" for m in
+                          ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05", "count_merged", "reg_err")),
+              " ".join(f"{m}={v:.3f}" for m, v in extra.items()))
 
 
 if __name__ == "__main__":
