@@ -1,6 +1,6 @@
 """3DGS PLY data <-> a Blender mesh object of loose vertices with per-point attributes (numpy foreach_set).
 
-The mesh holds the Gaussians in the *file's* frame (for polysense output: the first camera's OpenCV frame);
+The mesh holds the Gaussians in the *file's* frame (for polysense output: the reference camera's OpenCV frame);
 the object's (or its parent's) transform maps that frame into Blender, so export writes the local
 coordinates back unchanged and every raw value round-trips bit-exactly.
 

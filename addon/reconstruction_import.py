@@ -2,7 +2,7 @@
 
 Everything is built into a new collection that is linked to the scene only when all parts succeeded; on
 any failure every datablock created meanwhile is removed (:func:`datablock_rollback`), so nothing
-half-imported is left. Frames: the reconstruction's world is the first camera's OpenCV frame; a root
+half-imported is left. Frames: the reconstruction's world is its reference camera's OpenCV frame; a root
 empty carries ``frames.BLENDER_FROM_CAM_CV`` and the Gaussians, the mesh and the cameras are its children
 in that frame (cameras as Blender/OpenGL-axed cameras via ``frames.world_from_cam_cv_to_gl``).
 """

@@ -155,6 +155,13 @@ def orbit_angles_from_eye_world(eye_world: np.ndarray) -> tuple[float, float, fl
     return float(np.arctan2(y, x)), float(np.arcsin(np.clip(z / max(r, 1e-12), -1.0, 1.0))), r
 
 
+def upright_from_cam_cv(elevation_rad: float) -> np.ndarray:
+    """Rotation [3,3] from the OpenCV axes of an orbit camera (zero roll, looking at the object centre from
+    ``elevation_rad`` above its horizontal plane) to an upright object frame: +Z world up, +X the camera's
+    right, the camera in the XZ half-plane x > 0 (the world frame of that view seen at azimuth 0)."""
+    return look_at_world_from_cam_cv(orbit_eye_world(1.0, elevation_rad, 0.0), np.zeros(3))[:3, :3]
+
+
 # --- intrinsics -------------------------------------------------------------------------------
 
 
@@ -295,9 +302,9 @@ def matrix_to_quat_wxyz(rot: np.ndarray) -> np.ndarray:
 
 #: Rotation taking polysense world axes (Z up) to Blender world axes: identical by design.
 BLENDER_WORLD_FROM_WORLD = np.eye(4)
-#: The 3DGS PLYs polysense writes are in the *first input camera's OpenCV frame* (model output);
+#: The 3DGS PLYs polysense writes are in the *reference camera's OpenCV frame* (model output; cameras.json names the view);
 #: importing into Blender (Z up) maps that frame with this rotation so the object stands upright
-#: when the first camera looked roughly horizontally: (x, y, z)_cv -> (x, z, -y)_blender.
+#: when that camera looked roughly horizontally: (x, y, z)_cv -> (x, z, -y)_blender.
 BLENDER_FROM_CAM_CV = np.array(
     [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 )

@@ -43,12 +43,12 @@ def _generate(mesh: Path, out: Path, resolution: int, views: int) -> Path:
     return objs[0]
 
 
-def run(checkpoint: str | None, resolution: int, views: int = 8) -> dict:
+def run(checkpoint: str | None, resolution: int, views: int = 8, reference: str = "consensus") -> dict:
     import numpy as np
     from polysense.generator import dataset_format, frames
     from polysense.model.reconstruct import Reconstructor
 
-    rec = Reconstructor(checkpoint)
+    rec = Reconstructor(checkpoint, reference=reference)
     rows = {}
     with tempfile.TemporaryDirectory(prefix="polysense-counts-") as tmp:
         tmp = Path(tmp)
@@ -67,7 +67,7 @@ def run(checkpoint: str | None, resolution: int, views: int = 8) -> dict:
                 out[case] = {"merged": len(r.gaussians), "pixel_aligned": int((r.pixel_gaussians.view_index >= 0).sum()),
                              "views_left_out": int((~r.view_trusted).sum())}
             rows[name] = out
-    return {"resolution": resolution, "checkpoint": str(checkpoint or "shipped"), "rows": rows}
+    return {"resolution": resolution, "checkpoint": str(checkpoint or "shipped"), "reference": reference, "rows": rows}
 
 
 def write_report(result: dict, out_md: Path) -> None:
@@ -75,7 +75,7 @@ def write_report(result: dict, out_md: Path) -> None:
     cases = list(next(iter(rows.values())).keys())
     lines = ["# Gaussian counts of the shipped model: simple vs detailed object", "",
              f"Regenerate with `polysense bench counts` (or `python -m polysense.model.bench_counts`) (Cycles renders at {result['resolution']}², "
-             f"checkpoint {result['checkpoint']}). Merged = what `polysense reconstruct` writes; pixel-aligned = "
+             f"checkpoint {result['checkpoint']}, reference view: {result.get('reference', 'consensus')}). Merged = what `polysense reconstruct` writes; pixel-aligned = "
              "one Gaussian per pixel per view before carving and merging. The last row gives the reconstructor the "
              "ground-truth relative poses instead of registering the views (silhouette carving, no consistency filter).", "",
              "| input | " + " | ".join(f"{n} merged" for n in rows) + " | " + " | ".join(f"{n} pixel-aligned" for n in rows) + " |",
@@ -101,8 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs/bench_counts.md"))
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--reference", choices=["consensus", "first"], default="consensus",
+                    help="the reconstructor's reference view (first: the behaviour before the tenth session)")
     args = ap.parse_args(argv)
-    result = run(args.checkpoint, args.resolution)
+    result = run(args.checkpoint, args.resolution, reference=args.reference)
     write_report(result, args.out)
     print(args.out.read_text())
     return 0

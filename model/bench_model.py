@@ -27,7 +27,7 @@ from polysense.model import checkpoint as ckpt
 from polysense.model.network import ModelConfig, ReconNet
 from polysense.model.reconstruct import Reconstructor, reconstruct_files
 
-STAGES = ("load_images", "network", "align_views", "consistency_filter", "merge", "write_gaussians", "mesh", "write_cameras")
+STAGES = ("load_images", "reference_view", "network", "align_views", "consistency_filter", "merge", "write_gaussians", "mesh", "write_cameras")
 
 
 def _blob_image(rng: np.random.Generator, size: int) -> np.ndarray:
@@ -131,17 +131,21 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         f"{meta['device']}; model: {meta['model']} ({meta['params_m']:.2f} M parameters, input {meta['image_size']}²); "
         f"inputs {meta['input_size']}² RGBA PNGs; median of {meta['repeats']} runs after a warm-up. "
         "`wall` is image files to written `gaussians.ply`/`cameras.json`/mesh, model loading excluded.", "",
-        "| views | load images s | network s | align views s | prune + consistency filter s | merge s | write PLY s | mesh s | wall s | Gaussians written | pixel Gaussians | merged | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| views | load images s | reference view s | network s | align views s | prune + consistency filter s | merge s | write PLY s | mesh s | wall s | wall s, `--reference first` | Gaussians written | pixel Gaussians | merged | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append("| " + " | ".join(fmt(r[k]) for k in ("views", "load_images", "network", "align_views", "consistency_filter", "merge", "write_gaussians",
-                                                          "mesh", "wall_s", "gaussians_written", "pixel_gaussians",
-                                                          "merged", "peak_rss_mb")) + " |")
+        lines.append("| " + " | ".join(fmt(r.get(k)) for k in ("views", "load_images", "reference_view", "network", "align_views",
+                                                              "consistency_filter", "merge", "write_gaussians", "mesh", "wall_s",
+                                                              "wall_first_s", "gaussians_written", "pixel_gaussians", "merged",
+                                                              "peak_rss_mb")) + " |")
     if len(rows) >= 2:
         a, b = rows[0], rows[-1]
         lines += ["", f"Growth from {a['views']} to {b['views']} views: network x{b['network'] / a['network']:.2f}, "
-                      f"wall x{b['wall_s'] / a['wall_s']:.2f} (views x{b['views'] / a['views']:.0f})."]
+                      f"wall x{b['wall_s'] / a['wall_s']:.2f} (views x{b['views'] / a['views']:.0f}). The reference view "
+                      "(model/reference_view.py) reconstructs every view alone and compares the shapes of at most 8 "
+                      "of them, so its cost stops growing with the square of the views at 8; `--reference first` "
+                      "skips it."]
         merging = ", ".join(_share_of_network(r, ("merge",)) for r in rows if r["network"])
         stage = ", ".join(_share_of_network(r, ("consistency_filter", "merge")) for r in rows if r["network"])
         lines += ["", f"Merging (`merge_gaussians`) as a share of network time: {merging}. With the pruning and the "
@@ -170,9 +174,10 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     v = [r["views"] for r in rows]
-    for st in ("network", "consistency_filter", "merge", "mesh", "load_images", "write_gaussians"):
-        if all(r[st] is not None for r in rows):
-            ax.plot(v, [r[st] for r in rows], "o-", label=st)
+    for st in ("reference_view", "network", "align_views", "consistency_filter", "merge", "mesh", "load_images", "write_gaussians"):
+        pts = [(r["views"], r[st]) for r in rows if r.get(st) is not None]
+        if pts:  # stages that do not run at one view (reference view, registration) start at two
+            ax.plot(*zip(*pts), "o-", label=st)
     ax.plot(v, [r["wall_s"] for r in rows], "k--", label="wall (files to PLY)")
     ax.set_xscale("log", base=2)
     ax.set_yscale("log")
@@ -206,6 +211,10 @@ def main(argv: list[str] | None = None) -> int:
             "input_size": args.input_size, "repeats": args.repeats, "data": args.data}
     with tempfile.TemporaryDirectory() as td:
         rows = bench_inference(rec, sorted(args.views), args.input_size, args.repeats, Path(td))
+        rec.reference = "first"
+        for row, first in zip(rows, bench_inference(rec, sorted(args.views), args.input_size, args.repeats, Path(td))):
+            row["wall_first_s"] = first["wall_s"]
+        rec.reference = "consensus"
         add_rows = bench_add_views(rec.model, max(args.views), args.input_size, Path(td)) if max(args.views) > 1 else None
         train_row = bench_training(args.data, args.train_steps, Path(td)) if args.data else None
     if train_row:

@@ -33,9 +33,9 @@ def pick_held_out(root: Path) -> Path:
 
 
 def comparison_figure(images: list[Path], panels: list[tuple[str, np.ndarray, np.ndarray | None]], out_png: Path) -> None:
-    """Inputs, then point panels in view 0's camera frame: front (x, -y) and side (z, -y) projections.
+    """Inputs, then point panels in a camera frame: front (x, -y) and side (z, -y) projections.
 
-    ``panels``: (title, points [N,3] in view 0's OpenCV frame, colours [N,3] or None)."""
+    ``panels``: (title, points [N,3] in an input view's OpenCV frame, colours [N,3] or None)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,20 +83,25 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
     cfg = EvalConfig(dataset=root, points=8192)
     records = evaluate_object(rec, obj, (1, 2, 4), cfg)
     scores = {r["views"]: r["merged"] for r in records}
-    # Figure: ground truth and predictions (1 and 4 views) in view 0's camera frame, no alignment needed.
+    # Figure: each prediction next to the ground truth in its output frame (the reference view's camera), no
+    # alignment needed.
     import trimesh
     from polysense.generator import frames
 
     mesh = trimesh.load(obj / meta["ground_truth_mesh"], process=False)
     cams, _ = dataset_format.read_cameras(obj)
-    gt_cam0 = frames.transform_points(cams[int(order[0])].cam_from_world, mesh.sample(6000, seed=0))
-    panels = [("ground truth, front", gt_cam0, None)]
-    side = [("ground truth, side", gt_cam0, None)]
+    gt_world = mesh.sample(6000, seed=0)
+    panels, side = [], []
     for n in (1, 4):
         res = rec.reconstruct(images[:n])
+        r = res.reference_view
+        if n == 1 or r != 0:
+            gt = frames.transform_points(cams[int(order[r])].cam_from_world, gt_world)
+            panels.append((f"ground truth, input {r}'s frame, front", gt, None))
+            side.append((f"ground truth, input {r}'s frame, side", gt, None))
         g = res.gaussians.index(res.gaussians.opacities > 0.3)
         pts, col = g.means.double().numpy(), g.colors_rgb.numpy()
-        panels.append((f"{n} view(s): {len(res.gaussians)} Gaussians, front", pts, col))
+        panels.append((f"{n} view(s): {len(res.gaussians)} Gaussians, input {r}'s frame, front", pts, col))
         side.append((f"{n} view(s), side", pts, col))
     if figure is not None:
         comparison_figure(images, panels + side, figure)

@@ -34,7 +34,7 @@ def view_rows(checkpoint: str | None, dataset: Path, views: int, max_objects: in
     from polysense.model.evaluate import held_out_objects, view_order
     from polysense.model.reconstruct import Reconstructor
 
-    rec = Reconstructor(checkpoint, align_views=False)
+    rec = Reconstructor(checkpoint, align_views=False, reference="first")
     rows = []
     for d in held_out_objects(dataset, "all", max_objects):
         obj = load_object(d, DataConfig(image_size=rec.cfg.image_size))

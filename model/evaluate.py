@@ -7,9 +7,10 @@ views of a fixed permutation of its views (``rng = default_rng([seed, crc32(uid)
 contains the (n/2)-view set) are reconstructed by :class:`polysense.model.reconstruct.Reconstructor` from
 the RGB files, and scored with the protocol of :mod:`polysense.model.metrics`:
 
-* alignment ``gt_from_pred``: Umeyama on view 0's per-pixel predicted points (``result.output.points_cam0``)
-  vs the GT depth of the same pixels back-projected to the world (GT foreground pixels), refined by ICP
-  between the merged Gaussians' samples and the GT mesh samples;
+* alignment ``gt_from_pred``: Umeyama on the reference view's per-pixel predicted points
+  (``result.output.points_cam0[0, 0]``; the reference is the output frame, ``result.reference_view``) vs the GT
+  depth of the same pixels back-projected to the world (GT foreground pixels), refined by ICP between the
+  merged Gaussians' samples and the GT mesh samples;
 * Chamfer / precision / recall / F@{0.01, 0.02, 0.05} x object size for three outputs: merged Gaussians
   (``result.gaussians``), pixel-aligned Gaussians (``result.pixel_gaussians``: every pixel + query Gaussian,
   pruned at opacity 0.02 as the unmerged PLY is) and the TSDF mesh of the predicted depth completed by virtual
@@ -80,6 +81,8 @@ class EvalConfig:
     """Reconstructor option: the two-view azimuth classifier for registration (model/relative_azimuth.py)."""
     azimuth_top_bins: int = 2
     """Reconstructor option: azimuth bins per view searched with the classifier."""
+    reference: str = "consensus"
+    """Reconstructor option: the output frame's view, "consensus" (default) or "first"."""
     oracle_poses: bool = False
     """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
     bound that separates what the per-view geometry and the fusion can do from pose estimation."""
@@ -136,8 +139,9 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         given = np.stack([c0w @ obj.world_from_cam[i] for i in ids]) if cfg.oracle_poses else None
         result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given)
         t_rec = time.perf_counter() - t0
-        # --- alignment from view 0's per-pixel correspondences, refined by ICP on the merged samples
-        v0 = ids[0]
+        # --- alignment from the reference view's per-pixel correspondences, refined by ICP on the merged samples
+        ref = result.reference_view  # the output frame's view (consensus choice; 0 with --reference first)
+        v0 = ids[ref]
         gt_d0 = obj.depth_z[v0]
         fg0 = np.isfinite(gt_d0)
         gt_corr = frames.depth_z_to_points_world(np.where(fg0, gt_d0, 0.0), obj.K_px[v0], obj.world_from_cam[v0])[fg0]
@@ -151,7 +155,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         scale = M.similarity_scale(sim)
         rot = sim[:3, :3] / scale
         rec_out: dict = {"uid": obj.uid, "family": meta.get("family", obj.family), "categories": list(meta.get("categories", obj.categories)),
-                         "shape_tags": list(meta.get("shape_tags", [])), "views": n, "view_ids": ids,
+                         "shape_tags": list(meta.get("shape_tags", [])), "views": n, "view_ids": ids, "reference_view": ref,
                          "count_merged": len(result.gaussians), "count_pixel": len(result.pixel_gaussians), "alignment_scale": scale}  # fmt: skip
         # --- point-set scores for the three outputs
         pixel = result.pixel_gaussians.index(result.pixel_gaussians.opacities >= 0.02)
@@ -194,13 +198,16 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         rec_out["depth"] = {key: float(np.nanmean([d[key] for d in depth_rows])) for key in depth_rows[0]}
         cam0_from_world = frames.invert_rigid(obj.world_from_cam[v0])
         gt_c0c = np.stack([cam0_from_world @ obj.world_from_cam[vi] for vi in ids])
-        rec_out["camera"] = M.camera_errors(result.cam0_from_cam, gt_c0c, scale=scale)
+        first = [ref] + [k for k in range(n) if k != ref]  # camera_errors skips its row 0 (the identity)
+        rec_out["camera"] = M.camera_errors(result.cam0_from_cam[first], gt_c0c[first], scale=scale)
         # symmetry-blind pose score: view k's *true* surface (GT depth) placed with the predicted pose and the
         # GT-fitted similarity; its median distance to the GT surface / object size (0 for a perfect pose, and
         # for any pose a symmetric object cannot tell apart from it)
         reg = []
-        for k, vi in enumerate(ids[1:], start=1):
+        for k, vi in enumerate(ids):
             fgk = np.isfinite(obj.depth_z[vi])
+            if k == ref:
+                continue
             if fgk.sum() < 3:
                 continue
             own = frames.depth_z_to_points_cam_cv(np.where(fgk, obj.depth_z[vi], 0.0), obj.K_px[vi])[fgk] / scale
@@ -352,7 +359,8 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
         reconstructor = Reconstructor(cfg.checkpoint, device=cfg.device, consistency_footprints=cfg.consistency_footprints,
                                       carve_dilate_px=cfg.carve_dilate_px, carve_estimated_poses=cfg.carve_estimated_poses,
                                       incremental=cfg.incremental, align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
-                                      azimuth_checkpoint=cfg.azimuth_checkpoint, azimuth_top_bins=cfg.azimuth_top_bins)
+                                      azimuth_checkpoint=cfg.azimuth_checkpoint, azimuth_top_bins=cfg.azimuth_top_bins,
+                                      reference=cfg.reference)
     rec = reconstructor
     records = []
     for d in objs:

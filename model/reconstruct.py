@@ -7,8 +7,10 @@ composite RGBA over the fixed grey background, pad to a square with that grey, b
 ``image_size``. Extra sensor channels of a multi-sensor checkpoint are zero (no sensor data at inference).
 Predicted intrinsics are mapped back to each original image's pixel grid (undoing the resize and padding).
 
-Stages of :meth:`Reconstructor.add_views`: network (own-frame geometry per view, poses, queries) -> poses
-of views 1..N-1 by test-time registration (model/view_alignment.py; skipped when ``cam0_from_cam`` is
+Stages of :meth:`Reconstructor.add_views`: with two or more views and no given poses, the reference view
+(model/reference_view.py: every view reconstructed alone and mirrored, the most self-consistent one becomes
+the output frame and the network's first view) -> network (own-frame geometry per view, poses,
+queries) -> poses of the other views by test-time registration (model/view_alignment.py; skipped when ``cam0_from_cam`` is
 given) -> views registration could not place are left out of merging and the mesh -> with given poses,
 silhouette carving (model/silhouette.py); with registered poses, the cross-view consistency filter
 (merge.consistency_filter) -> merging (model/merge.py). ``report.json`` lists each view's registration
@@ -16,7 +18,7 @@ silhouette carving (model/silhouette.py); with registered poses, the cross-view 
 runs each view through the network alone, so ``add_views`` processes only the new views (see its attribute).
 
 Outputs of :func:`reconstruct_files`: ``gaussians.ply`` (standard 3DGS layout), ``cameras.json`` (dataset
-convention; the world is the first input camera's OpenCV frame), ``mesh.glb`` / ``mesh.ply`` (vertex
+convention; the world is the reference camera's OpenCV frame, ``report.json``'s ``reference_view``), ``mesh.glb`` / ``mesh.ply`` (vertex
 colours, when ``polysense.model.mesh_extract`` is importable), ``report.json`` (timings per stage, counts,
 peak memory, device, whether merging ran). With merging disabled or unavailable the written PLY is the
 pixel-aligned + query set without Gaussians below opacity 0.02 (mostly background pixels).
@@ -31,6 +33,7 @@ import os
 import resource
 import sys
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -75,7 +78,10 @@ class PreparedView:
 
 @dataclasses.dataclass
 class Result:
-    """A reconstruction. Frame: the first input view's OpenCV camera frame (the "world" of cameras.json)."""
+    """A reconstruction. Frame: the reference view's OpenCV camera frame (the "world" of cameras.json): input
+    ``reference_view``, chosen by self-consistency (model/reference_view.py) unless the Reconstructor is told
+    ``reference="first"`` or poses are given. Per-view fields are in input order; ``cam0_from_cam[i]`` is
+    reference_from_cam of input i (the identity for the reference)."""
 
     gaussians: GaussianSet  # merged (or the pruned pixel-aligned set when merging is off / unavailable)
     pixel_gaussians: GaussianSet  # every pixel Gaussian of every view + query Gaussians, unmerged
@@ -89,7 +95,13 @@ class Result:
     merged: bool
     timings_s: dict[str, float]
     view_trusted: np.ndarray  # [V] bool: False for views registration could not place (left out of merge and mesh)
-    output: ReconOutput
+    output: ReconOutput  # the network's output; its views in network order (input_order), row 0 = the reference
+    input_order: np.ndarray | None = None  # [V] input index of each network row (None: the input order)
+
+    @property
+    def reference_view(self) -> int:
+        """Input index of the view whose camera frame is the output frame."""
+        return 0 if self.input_order is None else int(self.input_order[0])
 
 
 def prepare_view(img: ImageInput, size: int, index: int = 0, azimuth_size: int | None = None) -> PreparedView:
@@ -129,7 +141,7 @@ class Reconstructor:
                  model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 1.0,
                  carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False,
                  incremental: bool = False, azimuth_checkpoint: str | os.PathLike | None = None,
-                 azimuth_top_bins: int = 2) -> None:
+                 azimuth_top_bins: int = 2, reference: str = "consensus", reference_config=None) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -172,6 +184,18 @@ class Reconstructor:
         :class:`~polysense.model.merge.IncrementalMerger` update. The joint default lets views attend to each
         other: measured +0.005 F@0.05 at 8 views on data/test (0.674 against 0.669), at the cost of
         rerunning every view on each call. Registered poses only (``cam0_from_cam`` needs the joint path)."""
+        if reference not in ("consensus", "first"):
+            raise ValueError(f"model/reconstruct.py: reference must be 'consensus' or 'first', got {reference!r}")
+        self.reference = reference
+        """Which view's frame is the output frame (joint path without given poses): "consensus" picks the view
+        whose single-view reconstruction is the most self-consistent: closest to the other views' and to that of
+        its own mirrored image (model/reference_view.py; measured in docs/model_training.md), "first" keeps the
+        first input. With given poses, with one view and in the incremental mode it is always the first."""
+        self.reference_config = reference_config
+        """model.reference_view.ReferenceConfig (None = its defaults)."""
+        self.reference_info: dict = {}
+        """The last choice (report.json's ``reference``): the chosen input view and, per view, its foreground
+        pixels, mean shape distance to the other candidates and mirror distance (None: not a candidate)."""
         self._own: ReconOutput | None = None  # incremental state: own-frame outputs of all views so far
         self._poses: np.ndarray | None = None
         self._merger = None
@@ -184,7 +208,8 @@ class Reconstructor:
 
     def reconstruct(self, images: Sequence[ImageInput], progress: Progress | None = None,
                     cam0_from_cam: np.ndarray | None = None, pose_scale: float | None = 1.0) -> Result:
-        """Reconstruct from these images (the first is the reference view); forgets earlier views.
+        """Reconstruct from these images; forgets earlier views. The output frame is the reference view's (see
+        the ``reference`` attribute; the first image with ``reference="first"`` or given poses).
 
         ``cam0_from_cam`` [V,4,4] (optional): known relative poses (OpenCV; model/known_poses.py reads them
         from a file); they replace the network's poses and the registration. The evaluation uses it for its
@@ -221,6 +246,67 @@ class Reconstructor:
                                  "to a Reconstructor with incremental=False")
             return self._add_incremental(start, progress, timings)
 
+        order = np.arange(len(self.views))
+        self.reference_info = {}
+        if self.reference == "consensus" and cam0_from_cam is None and len(self.views) > 1:
+            t0 = time.perf_counter()
+            progress("reference_view", 0.0)
+            order = self._consensus_order()
+            self.views = [self.views[i] for i in order]  # network order: the reference first
+            timings["reference_view"] = time.perf_counter() - t0
+            progress("reference_view", 1.0)
+        try:
+            return self._add_joint(progress, timings, cam0_from_cam, pose_scale, order)
+        finally:
+            inverse = np.argsort(order)
+            self.views = [self.views[k] for k in inverse]  # back to input order
+            for rec in self.alignment_info:
+                rec["view"] = int(order[rec["view"]])
+
+    def _consensus_order(self) -> np.ndarray:
+        """Network order with the consensus reference first (the others keep their input order)."""
+        from polysense.model import reference_view as rv
+
+        cfg = self.reference_config or rv.ReferenceConfig()
+        x = self._network_input(self.views)[0]  # [V, C, S, S]
+        v = len(self.views)
+        with torch.inference_mode():  # every view alone, and mirrored left-right: [2V, 1, ...]
+            single = self.model(torch.cat([x, torch.flip(x, dims=[-1])])[:, None])
+        fg_px = [int((single.fg_prob[b, 0] > 0.5).sum()) for b in range(v)]
+        cand = rv.candidate_views(np.asarray(fg_px), cfg)
+
+        def merged(b: int) -> GaussianSet:
+            g, _ = self._merge(pixel_gaussian_set(single, b).detach().to("cpu"), lambda s, f: None,
+                               self.consistency_footprints, {})
+            return g
+
+        clouds, mirror = [], []
+        for b in (int(c) for c in cand):
+            g, g_mirrored = merged(b), merged(b + v)
+            means, weights = g.means.double().numpy(), g.opacities.double().numpy()
+            rng = np.random.default_rng(zlib.crc32(means.tobytes()))  # seeded by content: input order does not matter
+            try:
+                clouds.append(rv.normalized_cloud(means, weights, cfg.max_points, rng))
+            except ValueError:
+                clouds.append(None)
+            mirror.append(rv.mirror_distance(means, weights, g_mirrored.means.double().numpy()))
+        D = rv.distance_matrix(clouds, cfg)
+        r = int(cand[rv.choose_reference(D, np.asarray(fg_px)[cand], np.asarray(mirror))])
+        mean_d = np.full(v, np.nan)
+        mean_d[cand] = D.sum(1) / max(len(cand) - 1, 1)
+        mirror_all = np.full(v, np.nan)
+        mirror_all[cand] = mirror
+
+        def rounded(a):
+            return [None if not np.isfinite(x) else round(float(x), 5) for x in a]
+
+        self.reference_info = {"reference_view": r, "foreground_px": fg_px, "mean_shape_distance": rounded(mean_d),
+                               "mirror_distance": rounded(mirror_all)}
+        return np.array([r] + [i for i in range(v) if i != r])
+
+    def _add_joint(self, progress: Progress, timings: dict[str, float], cam0_from_cam: np.ndarray | None,
+                   pose_scale: float | None, order: np.ndarray) -> Result:
+        """The joint path of :meth:`add_views` on ``self.views`` in network order (input ``order[k]`` is row k)."""
         t0 = time.perf_counter()
         progress("network", 0.0)
         with torch.inference_mode():
@@ -259,7 +345,7 @@ class Reconstructor:
         carved = self._carve(usable, out) if carving else usable
         timings["carve"] = time.perf_counter() - t0
         gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints, timings)
-        return self._result(out, gaussians, pixel_set, merged, timings)
+        return self._result(out, gaussians, pixel_set, merged, timings, order)
 
     def _network_input(self, views: list[PreparedView]) -> torch.Tensor:
         x = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2)[None]  # [1, V, 3, S, S]
@@ -322,7 +408,9 @@ class Reconstructor:
         return self._result(out, gaussians, pixel_set, True, timings)
 
     def _result(self, out: ReconOutput, gaussians: GaussianSet, pixel_set: GaussianSet, merged: bool,
-                timings: dict[str, float]) -> Result:
+                timings: dict[str, float], order: np.ndarray | None = None) -> Result:
+        """The Result of ``out`` (views in network order, ``self.views`` alike); per-view fields and the
+        Gaussians' view indices are put back in input order (network row k is input ``order[k]``)."""
         S = self.cfg.image_size
         cam0_from_cam = out.cam0_from_cam[0].double().cpu().numpy()
         K_model = model_intrinsics(out)
@@ -335,12 +423,18 @@ class Reconstructor:
             T[:3, :3] = U @ Vt
             cams.append(Camera(K_orig, T, pv.width, pv.height))
         depth = out.points_own[0, ..., 2].double().cpu().numpy()  # [V, S, S] z in each view's own camera
+        identity = order is None or bool((np.asarray(order) == np.arange(len(order))).all())
+        inv = None if identity else np.argsort(order)
+        back = (lambda a: a) if identity else (lambda a: a[inv])  # noqa: E731
         return Result(
-            gaussians=gaussians, pixel_gaussians=pixel_set, cameras=cams, K_model_px=K_model, cam0_from_cam=cam0_from_cam,
-            depth_z=depth.astype(np.float32), fg_prob=out.fg_prob[0].float().cpu().numpy(),
-            normals_cam0=out.normals_cam0[0].float().cpu().numpy(),
-            colors_rgb=np.stack([v.image for v in self.views]).astype(np.float32),
-            merged=merged, timings_s=timings, output=out, view_trusted=self._trusted(len(self.views)),
+            gaussians=gaussians if identity else _relabel_views(gaussians, order),
+            pixel_gaussians=pixel_set if identity else _relabel_views(pixel_set, order),
+            cameras=cams if identity else [cams[k] for k in inv], K_model_px=back(K_model), cam0_from_cam=back(cam0_from_cam),
+            depth_z=back(depth.astype(np.float32)), fg_prob=back(out.fg_prob[0].float().cpu().numpy()),
+            normals_cam0=back(out.normals_cam0[0].float().cpu().numpy()),
+            colors_rgb=back(np.stack([v.image for v in self.views]).astype(np.float32)),
+            merged=merged, timings_s=timings, output=out, view_trusted=back(self._trusted(len(self.views))),
+            input_order=None if identity else np.asarray(order),
         )
 
     def _rotation_hypotheses(self, timings: dict[str, float]) -> list[list[np.ndarray]] | None:
@@ -424,6 +518,13 @@ class Reconstructor:
         return g, False
 
 
+def _relabel_views(g: GaussianSet, order: np.ndarray) -> GaussianSet:
+    """``g`` with view indices from network rows to input indices (query Gaussians keep -1)."""
+    vi = g.view_index
+    lut = torch.as_tensor(np.asarray(order), dtype=vi.dtype, device=vi.device)
+    return dataclasses.replace(g, view_index=torch.where(vi >= 0, lut[vi.clamp_min(0)], vi))
+
+
 def _realign_views(out: ReconOutput, cfg=None, **incremental) -> tuple[ReconOutput, list[dict]]:
     """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along).
     ``incremental``: align_views's start / fixed_poses / fixed_trusted / view_seed (the incremental mode)."""
@@ -481,12 +582,14 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
                       merge: bool = True, progress: Progress | None = None, device: str = "cpu",
                       reconstructor: Reconstructor | None = None, watertight_mesh: bool = False,
                       consistency_footprints: float = 1.0, poses: str | os.PathLike | None = None,
-                      pose_scale: float | None = 1.0, azimuth_checkpoint: str | os.PathLike | None = None) -> dict[str, str]:
+                      pose_scale: float | None = 1.0, azimuth_checkpoint: str | os.PathLike | None = None,
+                      reference: str = "consensus") -> dict[str, str]:
     """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included).
 
     ``poses``: a cameras.json / transforms.json with every image's pose (model/known_poses.py), used instead of
     the registration; ``pose_scale`` multiplies its translations (None: fitted). ``azimuth_checkpoint``: a
-    relative-azimuth classifier (``polysense train-azimuth``) whose rotations the registration searches."""
+    relative-azimuth classifier (``polysense train-azimuth``) whose rotations the registration searches.
+    ``reference``: "consensus" or "first" (:class:`Reconstructor`; ignored when ``reconstructor`` is given)."""
     unknown = set(outputs) - {"gaussians", "mesh", "cameras"}
     if unknown:
         raise ValueError(f"model/reconstruct.py: unknown outputs {sorted(unknown)}; expected gaussians, mesh, cameras")
@@ -498,7 +601,7 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     t0 = time.perf_counter()
     progress("load_model", 0.0)
     rec = reconstructor or Reconstructor(checkpoint, device=device, merge=merge, max_gaussians=max_gaussians,
-                                         azimuth_checkpoint=azimuth_checkpoint)
+                                         azimuth_checkpoint=azimuth_checkpoint, reference=reference)
     rec.merge, rec.max_gaussians, rec.consistency_footprints = merge, max_gaussians, consistency_footprints
     timings["load_model"] = time.perf_counter() - t0
     progress("load_model", 1.0)
@@ -523,7 +626,8 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
         t0 = time.perf_counter()
         files = {i: {"rgb": str(Path(p).resolve())} for i, p in enumerate(image_paths)}
         data = dataset_format.cameras_json(result.cameras, files, extra={
-            "world": "the first input camera's OpenCV frame ("
+            "reference_view": result.reference_view,
+            "world": f"input camera {result.reference_view}'s OpenCV frame ("
                      + ("given poses, translations x pose_scale" if world_from_cam is not None else "predicted cameras, pose-free")
                      + ")"})
         dataset_format.write_json_atomic(out_dir / "cameras.json", data)
@@ -546,7 +650,7 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
             else:
                 from polysense.model.mesh_extract import write_mesh
 
-                paths = write_mesh(mesh, out_dir)  # PLY in the first camera's OpenCV frame, GLB in glTF axes
+                paths = write_mesh(mesh, out_dir)  # PLY in the reference camera's OpenCV frame, GLB in glTF axes
                 written["mesh_glb"], written["mesh_ply"] = str(paths["glb"]), str(paths["ply"])
                 report_extra["mesh_vertices"], report_extra["mesh_faces"] = len(mesh.vertices), len(mesh.faces)
         timings["mesh"] = time.perf_counter() - t0
@@ -557,7 +661,8 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
         "inputs": [str(p) for p in image_paths], "views": len(image_paths),
         "checkpoint": str(checkpoint or ckpt.DEFAULT_CHECKPOINT) if reconstructor is None else "<in memory>",
         "model_image_size": rec.cfg.image_size, "device": str(rec.device), "torch_threads": torch.get_num_threads(),
-        "merged": result.merged, "timings_s": timings,
+        "merged": result.merged, "timings_s": timings, "reference_view": result.reference_view,
+        **({"reference": rec.reference_info} if rec.reference_info else {}),
         "views_left_out": [int(i) for i in np.flatnonzero(~result.view_trusted)],
         "alignment": [{k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()} for r in rec.alignment_info],
         "counts": {"pixel_gaussians": n_pix, "query_gaussians": len(result.pixel_gaussians) - n_pix,
@@ -574,7 +679,8 @@ def cli_main(argv: list[str] | None = None) -> int:
     """``polysense reconstruct IMG [IMG ...] -o OUT [--checkpoint PATH] [--poses FILE [--poses-scale S]] [--max-gaussians N]
     [--no-merge] [--progress-jsonl] [--azimuth-checkpoint PATH]``."""
     ap = argparse.ArgumentParser(prog="polysense reconstruct", description="Reconstruct 3D Gaussians from 1..N images.")
-    ap.add_argument("images", nargs="+", help="PNG / JPEG / EXR images; the first is the reference view")
+    ap.add_argument("images", nargs="+", help="PNG / JPEG / EXR images (any order: the reference view is chosen by self-consistency "
+                    "unless --reference first)")
     ap.add_argument("-o", "--out", required=True, help="output folder")
     ap.add_argument("--checkpoint", default=None, help=f"safetensors checkpoint (default {ckpt.DEFAULT_CHECKPOINT})")
     ap.add_argument("--max-gaussians", type=int, default=None, help="cap on the written Gaussian count")
@@ -591,6 +697,9 @@ def cli_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--consistency-footprints", type=float, default=1.0,
                     help="drop Gaussians of views >= 1 farther than this many pixel footprints from view 0's and the "
                          "query Gaussians before merging (0 keeps every view)")
+    ap.add_argument("--reference", choices=["consensus", "first"], default="consensus",
+                    help="output frame: the view whose single-view reconstruction is the most self-consistent (default; "
+                         "model/reference_view.py) or the first image")
     ap.add_argument("--azimuth-checkpoint", default=None,
                     help="a two-view relative-azimuth classifier (polysense train-azimuth; not shipped, opt-in): the "
                          "registration searches look-at poses at its synchronized azimuths instead of free ICP")
@@ -611,7 +720,8 @@ def cli_main(argv: list[str] | None = None) -> int:
                                     merge=not args.no_merge, progress=progress, device=args.device,
                                     watertight_mesh=args.watertight_mesh,
                                     consistency_footprints=args.consistency_footprints, poses=args.poses,
-                                    pose_scale=pose_scale, azimuth_checkpoint=args.azimuth_checkpoint)
+                                    pose_scale=pose_scale, azimuth_checkpoint=args.azimuth_checkpoint,
+                                    reference=args.reference)
     except (ValueError, FileNotFoundError) as exc:
         print(f"polysense reconstruct: error: {exc}", file=sys.stderr)
         if args.progress_jsonl:

@@ -319,9 +319,12 @@ def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *imag
         pos = attr(gauss.data, "position", 3, "vector")
         assert np.all(np.isfinite(pos))
         extent = np.percentile(pos, 95, axis=0) - np.percentile(pos, 5, axis=0)
-        cam0 = np.asarray(cams[0].matrix_basis)[:3, 3]
+        with open(os.path.join(s.output_dir, "cameras.json")) as f:
+            ref = json.load(f)["reference_view"]  # the output frame's camera (0 with known poses)
+        assert ref == 0 or "known_poses" not in mode, ref
+        cam0 = np.asarray(sorted(cams, key=lambda o: o.name)[ref].matrix_basis)[:3, 3]
         dist = np.linalg.norm(np.median(pos, 0) - cam0)
-        assert np.abs(cam0).max() < 1e-5, f"first camera should sit at the reconstruction origin, got {cam0}"
+        assert np.abs(cam0).max() < 1e-5, f"the reference camera should sit at the reconstruction origin, got {cam0}"
         assert 1e-3 < extent.max() < 100 and 1e-3 < dist < 100, (extent, dist)
         with open(os.path.join(s.output_dir, "report.json")) as f:
             report = json.load(f)

@@ -49,11 +49,50 @@ def test_cli_writes_valid_ply_cameras_report(setup, tmp_path, capsys):
     assert ((op > 0) & (op < 1)).all()
     cams = json.loads((tmp_path / "out" / "cameras.json").read_text())
     assert len(cams["views"]) == 3
-    np.testing.assert_allclose(cams["views"][0]["world_from_cam"], np.eye(4), atol=1e-6)
+    ref = cams["reference_view"]  # the output frame is the consensus reference's camera
+    assert ref in (0, 1, 2) and cams["views"][ref]["files"]["rgb"].endswith(f"{ref:04d}.png")
+    np.testing.assert_allclose(cams["views"][ref]["world_from_cam"], np.eye(4), atol=1e-6)
     assert cams["views"][1]["width"] == 48
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["views"] == 3 and report["merged"] is False and report["peak_memory_mb"] > 0
-    assert {"network", "load_images", "write_gaussians"} <= set(report["timings_s"])
+    assert {"network", "load_images", "write_gaussians", "reference_view"} <= set(report["timings_s"])
+    assert report["reference_view"] == ref == report["reference"]["reference_view"]
+    assert len(report["reference"]["mean_shape_distance"]) == 3 and sorted(a["view"] for a in report["alignment"]) == [0, 1, 2]
+
+
+def test_consensus_reference_equals_that_view_given_first(setup, monkeypatch):
+    """Bookkeeping of the reference choice (forced to input 2 here): the result equals a reconstruction with that
+    image passed first and ``reference="first"``, with every per-view field back in input order."""
+    from polysense.model import reference_view as rv
+
+    root, path = setup
+    imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
+    monkeypatch.setattr(rv, "choose_reference", lambda D, fg, mirror=None: 2)
+    res = Reconstructor(path).reconstruct(imgs)
+    first = Reconstructor(path, reference="first").reconstruct([imgs[2], imgs[0], imgs[1]])
+    assert res.reference_view == 2 and first.reference_view == 0 and list(res.input_order) == [2, 0, 1]
+    torch.testing.assert_close(res.gaussians.means, first.gaussians.means, atol=0, rtol=0)
+    pos = {2: 0, 0: 1, 1: 2}  # input index -> row of `first`
+    for i in range(3):
+        np.testing.assert_array_equal(res.cam0_from_cam[i], first.cam0_from_cam[pos[i]])
+        np.testing.assert_array_equal(res.depth_z[i], first.depth_z[pos[i]])
+        np.testing.assert_array_equal(res.colors_rgb[i], first.colors_rgb[pos[i]])
+        assert res.cameras[i].width == first.cameras[pos[i]].width
+    np.testing.assert_allclose(res.cam0_from_cam[2], np.eye(4), atol=1e-6)
+    vi_res, vi_first = res.pixel_gaussians.view_index, first.pixel_gaussians.view_index
+    lut = torch.tensor([2, 0, 1])  # row of `first` -> input index
+    assert torch.equal(vi_res, torch.where(vi_first >= 0, lut[vi_first.clamp_min(0)], vi_first))
+
+
+def test_consensus_reference_does_not_depend_on_the_input_order(setup):
+    root, path = setup
+    imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
+    model, _ = ckpt.load_model(path)
+    with torch.no_grad():  # an untrained network predicts no foreground: make every pixel foreground
+        model.pixel_out.bias[7] = 3.0
+    a = Reconstructor(model=model).reconstruct(imgs)
+    b = Reconstructor(model=model).reconstruct(imgs[::-1])
+    assert imgs[a.reference_view] == imgs[::-1][b.reference_view]
 
 
 def test_max_gaussians_and_merge(setup, tmp_path):
