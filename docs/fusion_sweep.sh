@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The fusion-defaults table of docs/model_training.md: polysense eval on the first 14 data/eval objects with
 # registered and with ground-truth poses, for three fusion settings. Writes out/sweep/<name>/eval.md; prints
-# merged F@0.05 per view count. Usage: bash docs/fusion_sweep.sh [DATASET]
+# merged F@0.05 per view count (reference view: the first input, as measured). Usage: bash docs/fusion_sweep.sh [DATASET]
 set -euo pipefail
 data=${1:-data/eval}
 py=${PY:-.venv/bin/python}
 run() {
   name=$1; shift
   "$py" -m polysense.generator.cli eval --dataset "$data" --split all --max-objects 14 --points 8192 \
-    --out "out/sweep/$name" "$@" > /dev/null
+    --reference first --out "out/sweep/$name" "$@" > /dev/null
   printf '%-28s' "$name"
   "$py" -c "import json,sys; d=json.load(open('out/sweep/$name/eval.json'))['by_views']; print(' / '.join(f\"{d[k]['merged_fscore@0.05']:.3f}\" for k in ('1','2','4','8')))"
 }

@@ -44,7 +44,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--out", default=None, help="write the per-view rows as JSON")
     args = ap.parse_args()
-    rec = Reconstructor(None, azimuth_checkpoint=args.azimuth_checkpoint, carve_estimated_poses=True,
+    rec = Reconstructor(None, reference="first", azimuth_checkpoint=args.azimuth_checkpoint, carve_estimated_poses=True,
                         consistency_footprints=0.0)
     rows = []
     for d in held_out_objects(Path(args.dataset), "all"):

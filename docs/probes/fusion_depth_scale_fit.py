@@ -28,4 +28,4 @@ def wp(out, T):
     out = dataclasses.replace(out, points_own=out.points_own * st, pixel_scales=out.pixel_scales * st)
     return orig(out, T)
 R.with_poses = wp
-E.run_eval(E.EvalConfig(dataset=Path("data/eval"), out=Path(out_dir), split="all", oracle_poses=True))
+E.run_eval(E.EvalConfig(dataset=Path("data/eval"), out=Path(out_dir), split="all", oracle_poses=True, reference="first"))

@@ -11,4 +11,4 @@ def pgs(out, item=0, include_queries=True, min_opacity=0.0):
     out2 = dataclasses.replace(out, pixel_opacity=torch.where(fg >= thr, out.pixel_opacity, torch.zeros_like(out.pixel_opacity)))
     return orig(out2, item, include_queries, min_opacity)
 R.pixel_gaussian_set = pgs
-E.run_eval(E.EvalConfig(dataset=Path(sys.argv[3] if len(sys.argv) > 3 else "data/eval"), out=Path(sys.argv[2]), split="all"))
+E.run_eval(E.EvalConfig(dataset=Path(sys.argv[3] if len(sys.argv) > 3 else "data/eval"), out=Path(sys.argv[2]), split="all", reference="first"))

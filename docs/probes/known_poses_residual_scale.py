@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from polysense.generator import dataset_format, frames
 from polysense.model import evaluate as E, reconstruct as R, known_poses as kp
 torch.set_num_threads(2)
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False)
+rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
 grid = np.round(np.arange(0.70, 1.31, 0.05), 2)
 print("scale     ", " ".join(f"{g:5.2f}" for g in grid))
 best = []

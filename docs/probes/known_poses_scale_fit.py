@@ -6,7 +6,7 @@ import numpy as np, torch
 from polysense.generator import dataset_format
 from polysense.model import evaluate as E, reconstruct as R, known_poses as kp
 torch.set_num_threads(2)
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors")
+rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")
 rows = []
 for d in E.held_out_objects(Path("data/eval"), "all", int(sys.argv[1])):
     cams, files = dataset_format.read_cameras(d)

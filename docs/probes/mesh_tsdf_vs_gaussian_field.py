@@ -6,7 +6,7 @@ from polysense.model import evaluate as E, reconstruct as R, metrics as M
 from polysense.model.mesh_extract import MeshConfig, extract_mesh, extract_mesh_from_gaussians
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1])
+rec = R.Reconstructor(sys.argv[1], reference="first")
 res = {}
 for d in E.held_out_objects(Path(sys.argv[2]), "all", int(sys.argv[3])):
     meta = __import__("json").loads((d / "meta.json").read_text())

@@ -7,7 +7,7 @@ from polysense.generator import dataset_format
 from polysense.model import evaluate as E, reconstruct as R
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False)
+rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
 rows = []
 for d in E.held_out_objects(Path("data/eval"), "all", 27):
     obj = load_object(d, DataConfig(image_size=64))

@@ -84,8 +84,8 @@ def main() -> None:
     ap.add_argument("--joint", action="store_true", help="the joint all-view pass joins the ensemble")
     ap.add_argument("--max-objects", type=int, default=0)
     args = ap.parse_args()
-    cfg = EvalConfig(dataset=Path(args.dataset), out=Path(args.out), split="all", max_objects=args.max_objects)
-    rec = EnsembleReconstructor(None, queries=args.queries, joint=args.joint)
+    cfg = EvalConfig(dataset=Path(args.dataset), out=Path(args.out), split="all", max_objects=args.max_objects, reference="first")
+    rec = EnsembleReconstructor(None, queries=args.queries, joint=args.joint, reference="first")
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():
         print(k, " ".join(f"{m}={row[m]:.3f}" for m in ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05",

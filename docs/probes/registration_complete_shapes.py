@@ -8,7 +8,7 @@ from polysense.model import evaluate as E, reconstruct as R, view_alignment as v
 from polysense.model.silhouette import dilate_masks
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(1)
-rec = R.Reconstructor(sys.argv[1], align_views=True)
+rec = R.Reconstructor(sys.argv[1], align_views=True, reference="first")
 NV = int(sys.argv[2]); trim = float(sys.argv[3]); w = float(sys.argv[4])
 cfg = va.AlignConfig(trim=trim, silhouette_weight=w)
 res = {"current": [], "complete": []}; tt = 0

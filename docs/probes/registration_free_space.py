@@ -66,7 +66,7 @@ def align(points_own, fg_prob, T_pred, q, cfg=None, rng=None, K_px=None, **kw):
 
 
 va.align_views = align
-rec = R.Reconstructor(ck)
+rec = R.Reconstructor(ck, reference="first")
 cur = {}
 orig_rec = rec.reconstruct
 
@@ -99,7 +99,7 @@ def realign(out, cfg=None):
 R._realign_views = realign
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", nobj):
-    recs += E.evaluate_object(rec, d, (1, 2, 4, 8), E.EvalConfig(dataset=Path("data/eval")))
+    recs += E.evaluate_object(rec, d, (1, 2, 4, 8), E.EvalConfig(dataset=Path("data/eval"), reference="first"))
 for n in (1, 2, 4, 8):
     print(n, "F@0.05 %.4f" % np.mean([r["merged"]["fscore@0.05"] for r in recs if r["views"] == n]),
           "count %.0f" % np.mean([r["count_merged"] for r in recs if r["views"] == n]))

@@ -7,7 +7,7 @@ from polysense.model import evaluate as E, reconstruct as R, view_alignment as v
 from polysense.model.silhouette import dilate_masks
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(1)
-rec = R.Reconstructor(sys.argv[1], align_views=True)
+rec = R.Reconstructor(sys.argv[1], align_views=True, reference="first")
 cfg = va.AlignConfig()
 rows = []
 for d in E.held_out_objects(Path("data/eval"), "all", 10):

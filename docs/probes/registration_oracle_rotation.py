@@ -23,7 +23,7 @@ from polysense.generator import dataset_format, frames
 from polysense.model import evaluate as E, reconstruct as R, view_alignment as va
 torch.set_num_threads(2)
 mode, fusion, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors")
+rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")
 orig_reconstruct, orig_register = rec.reconstruct, va.register_view
 state = {"R": [], "k": 0}
 LOOKAT_OFFSET = 0.264  # object centre behind the median visible depth (orbit_distance_estimates.py, data/eval)
@@ -173,7 +173,7 @@ def reconstruct(imgs, progress=None, cam0_from_cam=None):
 
 
 rec.reconstruct = reconstruct
-cfg = E.EvalConfig(dataset=Path("data/eval"), oracle_poses=True)
+cfg = E.EvalConfig(dataset=Path("data/eval"), oracle_poses=True, reference="first")
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", n):
     recs += E.evaluate_object(rec, d, (1, 2, 4, 8), cfg)

@@ -15,7 +15,7 @@ mode = sys.argv[4] if len(sys.argv) > 4 else "oracle"
 fusion = sys.argv[5] if len(sys.argv) > 5 else "filter"
 from polysense.model.view_alignment import AlignConfig
 sw = float(sys.argv[6]) if len(sys.argv) > 6 else 1.0
-rec = R.Reconstructor(ck, align_config=AlignConfig(silhouette_weight=sw), consistency_footprints=0.0 if fusion != "filter" else 2.0, carve_estimated_poses=fusion == "carve")
+rec = R.Reconstructor(ck, align_config=AlignConfig(silhouette_weight=sw), consistency_footprints=0.0 if fusion != "filter" else 2.0, carve_estimated_poses=fusion == "carve", reference="first")
 cur = {}
 orig_rec = rec.reconstruct
 def wrapped(paths, cam0_from_cam=None, progress=None):
@@ -43,7 +43,7 @@ def realign(out, cfg=None):
             info[k]["trusted"] = reg < thr
     return out2, info
 R._realign_views = realign
-cfg = E.EvalConfig(dataset=Path("data/eval"))
+cfg = E.EvalConfig(dataset=Path("data/eval"), reference="first")
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", nobj):
     recs += E.evaluate_object(rec, d, (1, 2, 4, 8), cfg)

@@ -10,7 +10,7 @@ from polysense.model.silhouette import dilate_masks
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
 NV = int(sys.argv[1]); W_RES = float(sys.argv[2]); NOBJ = int(sys.argv[3]) if len(sys.argv) > 3 else 27
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False)
+rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
 def Wl(az, e, r):
     return frames.look_at_world_from_cam_cv(r * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)]), np.zeros(3))
 ELS = np.radians(np.arange(-10, 41, 10.0)); AZS = np.radians(np.arange(0, 360, 5.0)); DS = np.array([-0.2, -0.1, 0.0, 0.1, 0.2])

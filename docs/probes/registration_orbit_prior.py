@@ -14,7 +14,7 @@ from polysense.model import evaluate as E, reconstruct as R, view_alignment as v
 from polysense.model.silhouette import dilate_masks
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1], align_views=False)
+rec = R.Reconstructor(sys.argv[1], align_views=False, reference="first")
 cfg = va.AlignConfig(); nv = int(sys.argv[2]); w_sil = float(sys.argv[3]); se = np.radians(float(sys.argv[4])); sr = float(sys.argv[5]); nrng = np.random.default_rng(1)
 def W(az, e, r):
     return frames.look_at_world_from_cam_cv(r * np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)]), np.zeros(3))

@@ -7,8 +7,8 @@ from polysense.model import evaluate as E, reconstruct as R, view_alignment as v
 from polysense.model.silhouette import dilate_masks
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(1)
-rec = R.Reconstructor(sys.argv[1], align_views=True)
-rec_net = R.Reconstructor(sys.argv[1], align_views=False)
+rec = R.Reconstructor(sys.argv[1], align_views=True, reference="first")
+rec_net = R.Reconstructor(sys.argv[1], align_views=False, reference="first")
 NV = int(sys.argv[2]); trim = float(sys.argv[3]); w = float(sys.argv[4])
 cfg = va.AlignConfig(trim=trim, silhouette_weight=w, azimuth_steps=12, tilts_deg=(-30, 0, 30), refine_top=3)
 res = {"current": [], "pairs": [], "network": [], "orbit_prior_random": []}

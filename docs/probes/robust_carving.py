@@ -54,8 +54,8 @@ def main() -> None:
     ap.add_argument("--oracle-poses", action="store_true")
     ap.add_argument("--consistency-footprints", type=float, default=0.0)
     args = ap.parse_args()
-    cfg = EvalConfig(dataset=Path(args.dataset), out=Path(args.out), split="all", oracle_poses=args.oracle_poses)
-    rec = RobustCarveReconstructor(None, fraction=args.fraction, azimuth_checkpoint=args.azimuth_checkpoint,
+    cfg = EvalConfig(dataset=Path(args.dataset), out=Path(args.out), split="all", oracle_poses=args.oracle_poses, reference="first")
+    rec = RobustCarveReconstructor(None, reference="first", fraction=args.fraction, azimuth_checkpoint=args.azimuth_checkpoint,
                                    carve_estimated_poses=True, consistency_footprints=args.consistency_footprints)
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():

@@ -7,7 +7,7 @@ from polysense.model import evaluate as E, reconstruct as R
 from polysense.model.silhouette import dilate_masks, project_to_pixels
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1])
+rec = R.Reconstructor(sys.argv[1], reference="first")
 NV = int(sys.argv[2])
 def coherence(T, K, masks, centre, half, n=40):
     ax = np.linspace(-half, half, n)

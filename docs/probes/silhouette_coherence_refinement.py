@@ -7,7 +7,7 @@ from polysense.model import evaluate as E, reconstruct as R, metrics as M, view_
 from polysense.model.silhouette import project_to_pixels
 from polysense.model.data import DataConfig, load_object
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1])
+rec = R.Reconstructor(sys.argv[1], reference="first")
 NGRID = int(sys.argv[2]) if len(sys.argv) > 2 else 24
 def make_grid(centre, half, n):
     ax = np.linspace(-half, half, n)

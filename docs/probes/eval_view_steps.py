@@ -1,0 +1,42 @@
+"""Probe: how large is a step between view counts against the noise of the object sample?
+
+Reads one or more ``polysense eval`` outputs and prints, per step (1 -> 2, 2 -> 4, 4 -> 8 views), the mean change
+of the merged F@0.05 over objects, the standard deviation of the per-object changes, the standard error of the
+mean change and the number of objects that gain. With a second file, also the per-object change between the two
+runs at each view count.
+
+    python docs/probes/eval_view_steps.py docs/eval/eval.json [out/base_test/eval.json]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+
+def per_object(path: str, key: str = "fscore@0.05") -> dict[str, dict[int, float]]:
+    out: dict[str, dict[int, float]] = {}
+    for r in json.load(open(path))["records"]:
+        out.setdefault(r["uid"], {})[r["views"]] = r["merged"][key]
+    return out
+
+
+def main() -> None:
+    runs = [per_object(p) for p in sys.argv[1:]]
+    a = runs[0]
+    print(f"{sys.argv[1]}: {len(a)} objects, merged F@0.05")
+    for lo, hi in ((1, 2), (2, 4), (4, 8)):
+        d = np.array([a[u][hi] - a[u][lo] for u in a])
+        print(f"  {lo} -> {hi} views: mean {d.mean():+.4f}, per-object std {d.std():.3f}, standard error "
+              f"{d.std() / np.sqrt(len(d)):.4f}, {int((d > 0).sum())} of {len(d)} objects gain")
+    if len(runs) > 1:
+        b = runs[1]
+        for v in (2, 4, 8):
+            d = np.array([a[u][v] - b[u][v] for u in a])
+            print(f"  {v} views, {sys.argv[1]} - {sys.argv[2]}: mean {d.mean():+.4f}, per-object std {d.std():.3f}")
+
+
+if __name__ == "__main__":
+    main()
