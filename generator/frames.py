@@ -162,6 +162,12 @@ def upright_from_cam_cv(elevation_rad: float) -> np.ndarray:
     return look_at_world_from_cam_cv(orbit_eye_world(1.0, elevation_rad, 0.0), np.zeros(3))[:3, :3]
 
 
+def mirror_left_right_cam_cv(points_cam_cv: np.ndarray) -> np.ndarray:
+    """Points [..., 3] of a camera (OpenCV axes, centred principal point) as seen in its image mirrored
+    left-right: x -> -x (the mirror is a reflection, not a rotation)."""
+    return np.asarray(points_cam_cv, np.float64) * np.array([-1.0, 1.0, 1.0])
+
+
 # --- intrinsics -------------------------------------------------------------------------------
 
 

@@ -61,6 +61,12 @@ class ReferenceConfig:
     square of the number compared)."""
 
 
+def _weighted_centre_radius(p: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
+    """Weighted centroid [3] and weighted RMS radius of points p [N,3] (w >= 0 with a positive sum)."""
+    c = (p * w[:, None]).sum(0) / w.sum()
+    return c, max(math.sqrt(float((w * ((p - c) ** 2).sum(1)).sum() / w.sum())), 1e-12)
+
+
 def normalized_cloud(points: np.ndarray, weights: np.ndarray, max_points: int, rng: np.random.Generator) -> np.ndarray:
     """``points`` [N,3] centred on their ``weights``-weighted centroid, scaled to unit weighted RMS radius,
     subsampled to ``max_points`` (probability proportional to weight) when larger."""
@@ -68,10 +74,8 @@ def normalized_cloud(points: np.ndarray, weights: np.ndarray, max_points: int, r
     w = np.clip(np.asarray(weights, np.float64).reshape(-1), 0.0, None)
     if len(p) == 0 or w.sum() <= 0:
         raise ValueError("reference_view.py: an empty cloud (no Gaussian with positive opacity) has no shape")
-    c = (p * w[:, None]).sum(0) / w.sum()
-    q = p - c
-    s = math.sqrt(float((w * (q**2).sum(1)).sum() / w.sum()))
-    q = q / max(s, 1e-12)
+    c, radius = _weighted_centre_radius(p, w)
+    q = (p - c) / radius
     if len(q) > max_points:
         q = q[rng.choice(len(q), max_points, replace=False, p=w / w.sum())]
     return q
@@ -178,14 +182,13 @@ def mirror_distance(points: np.ndarray, weights: np.ndarray, mirrored_points: np
     left-right mirrored image, mirrored back: x -> -x), over the ``weights``-weighted RMS radius of ``points``.
     A network that has understood the object predicts the mirrored object for the mirrored image."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
-    q = np.asarray(mirrored_points, np.float64).reshape(-1, 3) * np.array([-1.0, 1.0, 1.0])
+    q = frames.mirror_left_right_cam_cv(np.asarray(mirrored_points, np.float64).reshape(-1, 3))
     w = np.clip(np.asarray(weights, np.float64).reshape(-1), 0.0, None)
     if len(p) == 0 or len(q) == 0 or w.sum() <= 0:
         return np.inf
-    c = (p * w[:, None]).sum(0) / w.sum()
-    radius = math.sqrt(float((w * ((p - c) ** 2).sum(1)).sum() / w.sum()))
+    _, radius = _weighted_centre_radius(p, w)
     chamfer = 0.5 * (cKDTree(p).query(q)[0].mean() + cKDTree(q).query(p)[0].mean())
-    return float(chamfer / max(radius, 1e-12))
+    return float(chamfer / radius)
 
 
 def choose_reference(distances: np.ndarray, foreground_px: np.ndarray, mirror: np.ndarray | None = None) -> int:

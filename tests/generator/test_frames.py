@@ -121,3 +121,12 @@ def test_bad_inputs():
         frames.look_at_world_from_cam_cv([0, 0, 0], [0, 0, 0])
     with pytest.raises(ValueError):
         frames.world_from_source_axes("X")
+
+
+def test_mirror_left_right_matches_a_flipped_image():
+    """A point mirrored with the helper projects where the left-right flipped image puts it (centred K)."""
+    K = frames.K_from_fov(np.radians(50.0), 64, 48)
+    p = np.array([[0.3, -0.2, 2.0], [-0.1, 0.4, 1.5]])
+    uv, uv_m = frames.project_points_cv(p, K), frames.project_points_cv(frames.mirror_left_right_cam_cv(p), K)
+    np.testing.assert_allclose(uv_m[:, 0], 64 - uv[:, 0])
+    np.testing.assert_allclose(uv_m[:, 1], uv[:, 1])

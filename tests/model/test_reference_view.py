@@ -105,7 +105,7 @@ def test_candidates_are_the_views_with_the_most_foreground():
 def test_mirror_distance_is_zero_for_an_equivariant_prediction_and_scale_free():
     rng = np.random.default_rng(4)
     p = _box(rng) + np.array([0.1, 0.0, 2.0])
-    mirrored_back = p * np.array([-1.0, 1.0, 1.0])  # what the mirrored image's reconstruction holds
+    mirrored_back = frames.mirror_left_right_cam_cv(p)  # what the mirrored image's reconstruction holds
     w = np.ones(len(p))
     assert rv.mirror_distance(p, w, mirrored_back) == pytest.approx(0.0, abs=1e-12)
     off = rv.mirror_distance(p, w, mirrored_back + np.array([0.1, 0.0, 0.0]))
