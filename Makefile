@@ -10,7 +10,7 @@ DEBS   := libegl1 libgl1 libgl1-mesa-dri libllvm19 libx11-6 libxrender1 libxfixe
           libxcb1 libxext6 libsm6 libxxf86vm1
 DEMO   ?= out/demo
 
-.PHONY: setup system-deps demo test lint addon templates bench checkpoint figures clean-demo
+.PHONY: setup system-deps demo test lint addon templates bench checkpoint figures heldout clean-demo
 
 setup: $(STAMP)
 
@@ -60,6 +60,18 @@ checkpoint: setup
 	$(PY) -m polysense.generator.cli train --preset cpu --data-roots data/train --run-dir runs/cpu \
 	  --export model/checkpoints/polysense_small.safetensors
 	mkdir -p docs/training && cp runs/cpu/curve.csv runs/cpu/curve.png runs/cpu/train_config.json docs/training/
+
+# The held-out evaluations in docs/ (issue 4's check): data/test (27 objects, seed 3) and data/test2 (81
+# objects, seed 21, docs/eval_test2/PROTOCOL.md); generation resumes, ~1 h in all on 2 CPU cores.
+HELDOUT_GEN := --views 8 --resolution 128 --no-write-glb
+heldout: setup
+	$(PY) -m polysense.generator.cli generate --out data/test --count 27 --seed 3 $(HELDOUT_GEN)
+	$(PY) -m polysense.generator.cli generate --out data/test2 --count 81 --seed 21 $(HELDOUT_GEN)
+	$(PY) -m polysense.generator.cli eval --dataset data/test --split all --out docs/eval
+	$(PY) -m polysense.generator.cli eval --dataset data/test2 --split all --out docs/eval_test2
+	$(PY) -m polysense.generator.cli eval --dataset data/test2 --split all --reference first --out docs/eval_test2_first
+	$(PY) docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json > docs/eval_test2/view_steps.txt
+	$(PY) docs/probes/eval_view_steps.py docs/eval_test2/eval.json docs/eval_test2_first/eval.json >> docs/eval_test2/view_steps.txt
 
 # README / docs figures from the demo's output (run `make demo` first).
 figures: setup

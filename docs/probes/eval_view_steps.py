@@ -1,11 +1,13 @@
 """Probe: how large is a step between view counts against the noise of the object sample?
 
-Reads one or more ``polysense eval`` outputs and prints, per step (1 -> 2, 2 -> 4, 4 -> 8 views), the mean change
+Reads one or more ``polysense eval`` outputs and prints, per step (1 -> 2, 2 -> 4, 4 -> 8 views, and 1 -> 8), the mean change
 of the merged F@0.05 over objects, the standard deviation of the per-object changes, the standard error of the
 mean change and the number of objects that gain. With a second file, also the per-object change between the two
-runs at each view count.
+runs at each view count. With ``--pool``, the files are evaluations of different objects (e.g. two held-out
+splits) and are read as one sample.
 
     python docs/probes/eval_view_steps.py docs/eval/eval.json [out/base_test/eval.json]
+    python docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json
 """
 
 from __future__ import annotations
@@ -24,10 +26,17 @@ def per_object(path: str, key: str = "fscore@0.05") -> dict[str, dict[int, float
 
 
 def main() -> None:
-    runs = [per_object(p) for p in sys.argv[1:]]
+    args = sys.argv[1:]
+    pool = "--pool" in args
+    paths = [p for p in args if p != "--pool"]
+    runs = [per_object(p) for p in paths]
+    if pool:  # one sample: keys (file, uid), since uids repeat across splits
+        runs = [{(p, u): v for p, r in zip(paths, runs) for u, v in r.items()}]
     a = runs[0]
-    print(f"{sys.argv[1]}: {len(a)} objects, merged F@0.05")
-    for lo, hi in ((1, 2), (2, 4), (4, 8)):
+    print(f"{' + '.join(paths) if pool else paths[0]}: {len(a)} objects, merged F@0.05")
+    means = {v: np.mean([a[u][v] for u in a]) for v in (1, 2, 4, 8)}
+    print("  mean at 1 / 2 / 4 / 8 views: " + " / ".join(f"{means[v]:.3f}" for v in (1, 2, 4, 8)))
+    for lo, hi in ((1, 2), (2, 4), (4, 8), (1, 8)):
         d = np.array([a[u][hi] - a[u][lo] for u in a])
         print(f"  {lo} -> {hi} views: mean {d.mean():+.4f}, per-object std {d.std():.3f}, standard error "
               f"{d.std() / np.sqrt(len(d)):.4f}, {int((d > 0).sum())} of {len(d)} objects gain")
@@ -35,7 +44,7 @@ def main() -> None:
         b = runs[1]
         for v in (2, 4, 8):
             d = np.array([a[u][v] - b[u][v] for u in a])
-            print(f"  {v} views, {sys.argv[1]} - {sys.argv[2]}: mean {d.mean():+.4f}, per-object std {d.std():.3f}")
+            print(f"  {v} views, {paths[0]} - {paths[1]}: mean {d.mean():+.4f}, per-object std {d.std():.3f}")
 
 
 if __name__ == "__main__":
