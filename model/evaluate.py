@@ -14,7 +14,8 @@ the RGB files, and scored with the protocol of :mod:`polysense.model.metrics`:
 * Chamfer / precision / recall / F@{0.01, 0.02, 0.05} x object size for three outputs: merged Gaussians
   (``result.gaussians``), pixel-aligned Gaussians (``result.pixel_gaussians``: every pixel + query Gaussian,
   pruned at opacity 0.02 as the unmerged PLY is) and the TSDF mesh of the predicted depth completed by virtual
-  views of the merged Gaussians (:func:`polysense.model.mesh_extract.extract_mesh`, as ``reconstruct`` writes it);
+  views of the merged Gaussians (:func:`polysense.model.reconstruct.result_mesh`, as ``reconstruct`` writes it:
+  with registered poses only the reference view's depth, see ``Result.mesh_views``);
 * normal error: merged Gaussians' normals vs nearest GT normals (unoriented) and per-pixel predicted
   normals vs GT normal maps (oriented, GT foreground pixels);
 * depth AbsRel / delta<1.25 per view after median scaling; camera rotation / translation errors;
@@ -65,6 +66,9 @@ class EvalConfig:
     """Seed of the view permutations and point sampling."""
     mesh_resolution: int = 48
     """TSDF grid resolution for the mesh output."""
+    mesh_registered_views: bool = False
+    """Fuse the depth of every registered view into the mesh, not only the reference view's
+    (``Result.mesh_views``; with given poses every view is fused anyway)."""
     device: str = "cpu"
     """Torch device for the network."""
     consistency_footprints: float = 1.0
@@ -118,7 +122,8 @@ def _gt_mesh(obj_dir: Path, meta: dict):
 def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalConfig) -> list[dict]:
     """One record per view count for one object folder (see the module docstring)."""
     from polysense.model.data import DataConfig, load_object
-    from polysense.model.mesh_extract import MeshConfig, extract_mesh
+    from polysense.model.mesh_extract import MeshConfig
+    from polysense.model.reconstruct import result_mesh
 
     meta = json.loads((obj_dir / "meta.json").read_text()) if (obj_dir / "meta.json").is_file() else {}
     size = rec.model_config.image_size
@@ -161,16 +166,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         pixel = result.pixel_gaussians.index(result.pixel_gaussians.opacities >= 0.02)
         t0 = time.perf_counter()
         try:
-            t = result.view_trusted
-            pred_mesh = extract_mesh(
-                result.depth_z[t],
-                result.K_model_px[t],
-                result.cam0_from_cam[t],
-                result.fg_prob[t],
-                result.colors_rgb[t],
-                MeshConfig(resolution=cfg.mesh_resolution),
-                completion=result.gaussians,
-            )
+            pred_mesh = result_mesh(result, MeshConfig(resolution=cfg.mesh_resolution), cfg.mesh_registered_views)
         except ValueError as exc:  # e.g. no predicted foreground: score the mesh as missing, keep going
             pred_mesh, rec_out["mesh_error"] = None, str(exc)
         t_mesh = time.perf_counter() - t0
@@ -302,6 +298,7 @@ def write_charts(summary: dict, records: list[dict], out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     bv = summary["by_views"]
     views = [int(k) for k in bv]
@@ -317,6 +314,7 @@ def write_charts(summary: dict, records: list[dict], out: Path) -> None:
             )
     ax.set(xlabel="input views", ylabel="F-score", xscale="log", title="F-score vs views")
     ax.set_xticks(views, [str(v) for v in views])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # only the view counts as tick labels
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "fscore_vs_views.png", dpi=100)
@@ -326,6 +324,7 @@ def write_charts(summary: dict, records: list[dict], out: Path) -> None:
     ax.plot(views, [bv[str(v)]["count_merged"] for v in views], "s-", label="merged")
     ax.set(xlabel="input views", ylabel="Gaussians", xscale="log", yscale="log", title="Gaussian count vs views")
     ax.set_xticks(views, [str(v) for v in views])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "count_vs_views.png", dpi=100)

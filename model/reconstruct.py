@@ -97,11 +97,22 @@ class Result:
     view_trusted: np.ndarray  # [V] bool: False for views registration could not place (left out of merge and mesh)
     output: ReconOutput  # the network's output; its views in network order (input_order), row 0 = the reference
     input_order: np.ndarray | None = None  # [V] input index of each network row (None: the input order)
+    poses_given: bool = False  # the views were placed by given poses (cam0_from_cam), not registered
 
     @property
     def reference_view(self) -> int:
         """Input index of the view whose camera frame is the output frame."""
         return 0 if self.input_order is None else int(self.input_order[0])
+
+    def mesh_views(self, registered: bool = False) -> np.ndarray:
+        """[V] bool: the views whose depth :func:`result_mesh` fuses. With given poses every placed view; with
+        registered (estimated) poses only the reference view, unless ``registered``: a misplaced view's depth
+        both adds a wrong surface and carves free space through the right one, while the merged Gaussians
+        (fused into the mesh as the completion) have already kept only what agrees with the reference view."""
+        keep = self.view_trusted.copy()
+        if not (self.poses_given or registered):
+            keep &= np.arange(len(keep)) == self.reference_view
+        return keep
 
 
 def prepare_view(img: ImageInput, size: int, index: int = 0, azimuth_size: int | None = None) -> PreparedView:
@@ -435,6 +446,7 @@ class Reconstructor:
             colors_rgb=back(np.stack([v.image for v in self.views]).astype(np.float32)),
             merged=merged, timings_s=timings, output=out, view_trusted=back(self._trusted(len(self.views))),
             input_order=None if identity else np.asarray(order),
+            poses_given=any(rec.get("method") == "given" for rec in self.alignment_info),
         )
 
     def _rotation_hypotheses(self, timings: dict[str, float]) -> list[list[np.ndarray]] | None:
@@ -554,6 +566,18 @@ def _pose_scale(out: ReconOutput, cam0_from_cam: np.ndarray) -> tuple[float, flo
                                              model_intrinsics(out), dilate_masks(fg, acfg.silhouette_dilate_px))
 
 
+def result_mesh(result: Result, cfg=None, registered_views: bool = False):
+    """The mesh of a reconstruction (reference frame): TSDF fusion of :meth:`Result.mesh_views`' depth, then the
+    merged Gaussians rendered from virtual views around the object as the completion
+    (:func:`polysense.model.mesh_extract.extract_mesh`; ``cfg`` a MeshConfig). Raises ValueError when no
+    foreground was predicted."""
+    from polysense.model.mesh_extract import extract_mesh
+
+    t = result.mesh_views(registered_views)
+    return extract_mesh(result.depth_z[t], result.K_model_px[t], result.cam0_from_cam[t], result.fg_prob[t],
+                        result.colors_rgb[t], cfg, completion=result.gaussians)
+
+
 def model_intrinsics(out: ReconOutput, item: int = 0) -> np.ndarray:
     """Predicted K [V, 3, 3] at the network's pixel grid (fx = fy = focal_frac x width, centred principal point)."""
     S = out.points_own.shape[-2]
@@ -637,14 +661,12 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
         t0 = time.perf_counter()
         progress("mesh", 0.0)
         try:
-            from polysense.model.mesh_extract import MeshConfig, extract_mesh
+            from polysense.model.mesh_extract import MeshConfig
         except ImportError as exc:
             report_extra["mesh_error"] = f"mesh extractor unavailable: {exc}"
         else:
             try:
-                t = result.view_trusted
-                mesh = extract_mesh(result.depth_z[t], result.K_model_px[t], result.cam0_from_cam[t], result.fg_prob[t],
-                                    result.colors_rgb[t], MeshConfig(watertight=watertight_mesh), completion=result.gaussians)
+                mesh = result_mesh(result, MeshConfig(watertight=watertight_mesh))
             except ValueError as exc:  # e.g. no foreground predicted: the Gaussians are still written
                 report_extra["mesh_error"] = f"mesh extraction failed: {exc}"
             else:

@@ -270,3 +270,30 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
     assert "meta.json: neither a polysense cameras.json" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main([*imgs, "-o", str(tmp_path / "bad"), "--poses", str(obj / "cameras.json"), "--poses-scale", "-1"])
+
+
+def test_mesh_fuses_only_the_reference_depth_with_registered_poses(setup, monkeypatch):
+    """Registered poses: the mesh's TSDF takes the reference view's depth alone (``registered_views`` restores
+    every placed view); given poses: every view. Checked on the arrays handed to ``extract_mesh``."""
+    from polysense.generator import dataset_format
+    from polysense.model import known_poses, mesh_extract
+    from polysense.model.reconstruct import result_mesh
+
+    root, path = setup
+    obj = root / "fake-box-000"
+    imgs = [obj / "rgb" / f"{i:04d}.png" for i in range(3)]
+    model, _ = ckpt.load_model(path)
+    with torch.no_grad():  # every pixel foreground, so that each view has a surface
+        model.pixel_out.bias[7] = 3.0
+    seen = []
+    monkeypatch.setattr(mesh_extract, "extract_mesh", lambda depth, K, T, fg, rgb, cfg=None, completion=None: seen.append(depth) or len(depth))
+    res = Reconstructor(model=model).reconstruct(imgs)
+    assert not res.poses_given and res.mesh_views().sum() == 1 and res.mesh_views()[res.reference_view]
+    assert result_mesh(res) == 1
+    np.testing.assert_array_equal(seen[-1][0], res.depth_z[res.reference_view])
+    assert res.view_trusted.sum() > 1 and result_mesh(res, registered_views=True) == int(res.view_trusted.sum())
+    cams, _ = dataset_format.read_cameras(obj)
+    given = Reconstructor(model=model).reconstruct(imgs, cam0_from_cam=known_poses.relative_poses(np.stack([c.world_from_cam for c in cams])))
+    assert given.poses_given and result_mesh(given) == 3
+    one = Reconstructor(model=model).reconstruct(imgs[:1])
+    assert result_mesh(one) == 1
