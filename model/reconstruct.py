@@ -19,7 +19,8 @@ runs each view through the network alone, so ``add_views`` processes only the ne
 
 Outputs of :func:`reconstruct_files`: ``gaussians.ply`` (standard 3DGS layout), ``cameras.json`` (dataset
 convention; the world is the reference camera's OpenCV frame, ``report.json``'s ``reference_view``), ``mesh.glb`` / ``mesh.ply`` (vertex
-colours, when ``polysense.model.mesh_extract`` is importable), ``report.json`` (timings per stage, counts,
+colours, when ``polysense.model.mesh_extract`` is importable; :func:`result_mesh`: with registered poses the TSDF
+takes only the reference view's depth, with given poses every view's), ``report.json`` (timings per stage, counts,
 peak memory, device, whether merging ran). With merging disabled or unavailable the written PLY is the
 pixel-aligned + query set without Gaussians below opacity 0.02 (mostly background pixels).
 """
