@@ -72,6 +72,7 @@ heldout: setup
 	$(PY) -m polysense.generator.cli eval --dataset data/test2 --split all --reference first --out docs/eval_test2_first
 	$(PY) docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json > docs/eval_test2/view_steps.txt
 	$(PY) docs/probes/eval_view_steps.py docs/eval_test2/eval.json docs/eval_test2_first/eval.json >> docs/eval_test2/view_steps.txt
+	$(PY) docs/probes/eval_view_steps.py --by-family docs/eval_test2/eval.json docs/eval_test2_first/eval.json > docs/eval_test2/by_family.txt
 
 # README / docs figures from the demo's output (run `make demo` first).
 figures: setup

@@ -4,10 +4,12 @@ Reads one or more ``polysense eval`` outputs and prints, per step (1 -> 2, 2 -> 
 of the merged F@0.05 over objects, the standard deviation of the per-object changes, the standard error of the
 mean change and the number of objects that gain. With a second file, also the per-object change between the two
 runs at each view count. With ``--pool``, the files are evaluations of different objects (e.g. two held-out
-splits) and are read as one sample.
+splits) and are read as one sample. ``--by-family`` adds the mean F@0.05 per procedural family and view count of
+every file.
 
     python docs/probes/eval_view_steps.py docs/eval/eval.json [out/base_test/eval.json]
     python docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json
+    python docs/probes/eval_view_steps.py --by-family docs/eval_test2/eval.json docs/eval_test2_first/eval.json
 """
 
 from __future__ import annotations
@@ -27,8 +29,17 @@ def per_object(path: str, key: str = "fscore@0.05") -> dict[str, dict[int, float
 
 def main() -> None:
     args = sys.argv[1:]
-    pool = "--pool" in args
-    paths = [p for p in args if p != "--pool"]
+    pool, by_family = "--pool" in args, "--by-family" in args
+    paths = [p for p in args if p not in ("--pool", "--by-family")]
+    if by_family:
+        for p in paths:
+            print(f"{p}: merged F@0.05 per family at 1 / 2 / 4 / 8 views")
+            fam: dict[str, dict[int, list[float]]] = {}
+            for r in json.load(open(p))["records"]:
+                fam.setdefault(r["family"], {}).setdefault(r["views"], []).append(r["merged"]["fscore@0.05"])
+            for f in sorted(fam):
+                print(f"  {f:10s} " + " / ".join(f"{np.mean(fam[f][v]):.3f}" for v in (1, 2, 4, 8)) + f"  ({len(fam[f][1])} objects)")
+        return
     runs = [per_object(p) for p in paths]
     if pool:  # one sample: keys (file, uid), since uids repeat across splits
         runs = [{(p, u): v for p, r in zip(paths, runs) for u, v in r.items()}]
