@@ -201,9 +201,9 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         # for any pose a symmetric object cannot tell apart from it)
         reg = []
         for k, vi in enumerate(ids):
-            fgk = np.isfinite(obj.depth_z[vi])
             if k == ref:
                 continue
+            fgk = np.isfinite(obj.depth_z[vi])
             if fgk.sum() < 3:
                 continue
             own = frames.depth_z_to_points_cam_cv(np.where(fgk, obj.depth_z[vi], 0.0), obj.K_px[vi])[fgk] / scale
