@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: setup
-	$(PY) -m polysense.generator.demo --out $(DEMO)
+	$(PY) -m polysense.demo.run_demo --out $(DEMO)
 
 test: setup
 	$(PY) -m pytest -q
@@ -48,16 +48,16 @@ templates: setup
 	$(PY) blend_templates/build_templates.py
 
 bench: setup
-	$(PY) -m polysense.generator.cli bench all
+	$(PY) -m polysense.cli bench all
 
 # The shipped checkpoint's whole recipe: generate the training set (~6 min), then train the `cpu` preset
 # (9,000 steps, 1-6 views, ~70 min); 2 CPU cores. Rerunning resumes from runs/cpu/last. The training
 # curve in docs/training/ is the run's own curve.csv/png (written by polysense train), copied.
 checkpoint: setup
-	$(PY) -m polysense.generator.cli generate --out data/train --count 450 --views 8 --resolution 64 \
+	$(PY) -m polysense.cli generate --out data/train --count 450 --views 8 --resolution 64 \
 	  --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
 	  --points.uniform-count 0 --no-write-glb --seed 0
-	$(PY) -m polysense.generator.cli train --preset cpu --data-roots data/train --run-dir runs/cpu \
+	$(PY) -m polysense.cli train --preset cpu --data-roots data/train --run-dir runs/cpu \
 	  --export model/checkpoints/polysense_small.safetensors
 	mkdir -p docs/training && cp runs/cpu/curve.csv runs/cpu/curve.png runs/cpu/train_config.json docs/training/
 
@@ -65,20 +65,20 @@ checkpoint: setup
 # objects, seed 21, docs/eval_test2/PROTOCOL.md); generation resumes, ~1 h in all on 2 CPU cores.
 HELDOUT_GEN := --views 8 --resolution 128 --no-write-glb
 heldout: setup
-	$(PY) -m polysense.generator.cli generate --out data/test --count 27 --seed 3 $(HELDOUT_GEN)
-	$(PY) -m polysense.generator.cli generate --out data/test2 --count 81 --seed 21 $(HELDOUT_GEN)
-	$(PY) -m polysense.generator.cli eval --dataset data/test --split all --out docs/eval
-	$(PY) -m polysense.generator.cli eval --dataset data/test2 --split all --out docs/eval_test2
-	$(PY) -m polysense.generator.cli eval --dataset data/test2 --split all --reference first --out docs/eval_test2_first
+	$(PY) -m polysense.cli generate --out data/test --count 27 --seed 3 $(HELDOUT_GEN)
+	$(PY) -m polysense.cli generate --out data/test2 --count 81 --seed 21 $(HELDOUT_GEN)
+	$(PY) -m polysense.cli eval --dataset data/test --split all --out docs/eval
+	$(PY) -m polysense.cli eval --dataset data/test2 --split all --out docs/eval_test2
+	$(PY) -m polysense.cli eval --dataset data/test2 --split all --reference first --out docs/eval_test2_first
 	$(PY) docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json > docs/eval_test2/view_steps.txt
 	$(PY) docs/probes/eval_view_steps.py docs/eval_test2/eval.json docs/eval_test2_first/eval.json >> docs/eval_test2/view_steps.txt
 	$(PY) docs/probes/eval_view_steps.py --by-family docs/eval_test2/eval.json docs/eval_test2_first/eval.json > docs/eval_test2/by_family.txt
 
 # README / docs figures from the demo's output (run `make demo` first).
 figures: setup
-	$(PY) -m polysense.generator.dataset_figure $(DEMO)/dataset --objects 4 --out docs/dataset_example.png
-	$(PY) -m polysense.model.demo_reconstruct $(DEMO)/dataset $(DEMO)/reconstruction --figure docs/demo_reconstruction.png
-	$(PY) addon/render_readme_figure.py $(DEMO)/reconstruction --out docs/addon_render.png
+	$(PY) -m polysense.demo.dataset_figure $(DEMO)/dataset --objects 4 --out docs/dataset_example.png
+	$(PY) -m polysense.demo.demo_reconstruct $(DEMO)/dataset $(DEMO)/reconstruction --figure docs/demo_reconstruction.png
+	$(PY) -m polysense.demo.render_readme_figure $(DEMO)/reconstruction --out docs/addon_render.png
 
 clean-demo:
 	rm -rf $(DEMO)

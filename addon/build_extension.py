@@ -21,7 +21,7 @@ from pathlib import Path
 ADDON_DIR = Path(__file__).resolve().parent
 PROJECT_DIR = ADDON_DIR.parent
 #: Project entries copied into the wheel build staging folder (checkpoints and build outputs stay out).
-_PROJECT_ENTRIES = ("pyproject.toml", "README.md", "generator", "model", "addon")
+_PROJECT_ENTRIES = ("pyproject.toml", "README.md", "core", "generator", "model", "addon", "bench", "demo", "cli")
 _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "checkpoints", "wheels", "*.blend1", ".*")
 
 

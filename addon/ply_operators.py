@@ -6,8 +6,7 @@ import os
 
 import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
-from polysense.generator import frames
-from polysense.model import gaussian_ply
+from polysense.core import frames, gaussian_ply
 
 from . import gaussian_display, gaussian_object
 

@@ -4,7 +4,7 @@ No bpy here: this runs on a worker thread (``invoke``) or inline (``execute``). 
 ``progress(stage: str, fraction: float)`` callback; ``cancel`` is a ``threading.Event`` checked between
 steps (in-process: inside the model's progress callback; subprocess: the child is terminated).
 
-External Python contract: ``python -m polysense.model.reconstruct IMG... -o OUT [--checkpoint P]
+External Python contract: ``python -m polysense.model.reconstruction.reconstruct IMG... -o OUT [--checkpoint P]
 [--max-gaussians N] [--no-merge] [--poses FILE] --progress-jsonl`` prints one JSON object per line,
 ``{"stage": str, "progress": float}``, and finally ``{"done": true, "outputs": {...}}``.
 """
@@ -48,8 +48,8 @@ class ReconstructOptions:
 
 
 def in_process_available() -> tuple[bool, str]:
-    """Whether torch and ``polysense.model.reconstruct`` import in this Python, with the reason if not."""
-    for module in ("torch", "polysense.model.reconstruct"):
+    """Whether torch and ``polysense.model.reconstruction.reconstruct`` import in this Python, with the reason if not."""
+    for module in ("torch", "polysense.model.reconstruction.reconstruct"):
         try:
             importlib.import_module(module)
         except Exception as exc:  # ImportError, or a native library failing to load
@@ -87,8 +87,8 @@ def run_in_process(
     image_paths: Sequence[str], out_dir: str | os.PathLike, options: ReconstructOptions,
     progress: ProgressFn | None = None, cancel: threading.Event | None = None,
 ) -> dict:  # fmt: skip
-    """Call ``polysense.model.reconstruct.reconstruct_files`` in this process."""
-    from polysense.model.reconstruct import reconstruct_files
+    """Call ``polysense.model.reconstruction.reconstruct.reconstruct_files`` in this process."""
+    from polysense.model.reconstruction.reconstruct import reconstruct_files
 
     def on_progress(stage: str, fraction: float) -> None:
         if cancel is not None and cancel.is_set():
@@ -112,7 +112,7 @@ def run_in_process(
 
 def external_command(python: str, image_paths: Sequence[str], out_dir: str | os.PathLike, options: ReconstructOptions) -> list[str]:
     """The subprocess command line for the external Python."""
-    cmd = [python, "-m", "polysense.model.reconstruct", *image_paths, "-o", os.fspath(out_dir), "--progress-jsonl"]
+    cmd = [python, "-m", "polysense.model.reconstruction.reconstruct", *image_paths, "-o", os.fspath(out_dir), "--progress-jsonl"]
     if options.checkpoint:
         cmd += ["--checkpoint", options.checkpoint]
     if options.max_gaussians:
@@ -126,7 +126,7 @@ def external_command(python: str, image_paths: Sequence[str], out_dir: str | os.
 
 
 def check_external_python(python: str, timeout_s: float = 300.0) -> None:
-    """Raise ReconstructError unless ``python`` exists and imports torch and polysense.model.reconstruct."""
+    """Raise ReconstructError unless ``python`` exists and imports torch and polysense.model.reconstruction.reconstruct."""
     if not python:
         raise ReconstructError(
             "the model cannot run in Blender's Python (no torch) and no external Python is set in the "
@@ -134,7 +134,7 @@ def check_external_python(python: str, timeout_s: float = 300.0) -> None:
         )
     if not Path(python).is_file() or not os.access(python, os.X_OK):
         raise ReconstructError(f"external Python not found or not executable: {python}")
-    for module in ("torch", "polysense.model.reconstruct"):
+    for module in ("torch", "polysense.model.reconstruction.reconstruct"):
         try:
             proc = subprocess.run([python, "-c", f"import {module}"], capture_output=True, text=True, timeout=timeout_s)
         except (OSError, subprocess.TimeoutExpired) as exc:

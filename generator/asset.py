@@ -2,7 +2,7 @@
 
 Every renderer adapter (Cycles, Mitsuba, pyrender, Embree) consumes an :class:`ObjectAsset`; nothing here
 imports a renderer. Vertices are in the polysense world frame (Z up, metres of the normalized object,
-see :mod:`polysense.generator.frames`).
+see :mod:`polysense.core.frames`).
 """
 
 from __future__ import annotations

@@ -22,9 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from polysense.generator import frames, studio_template
+from polysense.core import frames
+from polysense.core.cameras import Camera
+from polysense.generator import studio_template
 from polysense.generator.asset import Material, ObjectAsset, Part
-from polysense.generator.cameras import Camera
 from polysense.generator.lights import Light, LightRig
 
 TEMPLATE_ENV = "POLYSENSE_BLEND_TEMPLATES"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from polysense.generator.cameras import CameraConfig
+from polysense.core.cameras import CameraConfig
 from polysense.generator.cycles_render import CyclesConfig
 from polysense.generator.geometry_render import GeometryRenderConfig
 from polysense.generator.lidar import LidarConfig

@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from polysense.generator import exr_io, studio_template
+from polysense.core import exr_io
+from polysense.generator import studio_template
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 
 CYCLES_SENSORS = frozenset({"rgb", "depth", "normal", "mask"})

@@ -30,8 +30,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from polysense.generator import exr_io, frames
-from polysense.generator.cameras import Camera
+from polysense.core import exr_io, frames
+from polysense.core.cameras import Camera
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 
 GEOMETRY_SENSORS = frozenset({"depth", "normal", "mask"})

@@ -38,11 +38,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from polysense.generator import frames
+from polysense.core import frames
+from polysense.core.cameras import Camera
+from polysense.core.exr_io import write_exr
 from polysense.generator import polarization as pol
 from polysense.generator.asset import Material, ObjectAsset
-from polysense.generator.cameras import Camera
-from polysense.generator.exr_io import write_exr
 from polysense.generator.lights import LightRig
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 

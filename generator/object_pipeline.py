@@ -16,13 +16,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from polysense.generator import dataset_format as fmt
-from polysense.generator import frames
+from polysense.core import dataset_format as fmt
+from polysense.core import frames
+from polysense.core.cameras import sample_cameras
+from polysense.core.seeding import rng_for
 from polysense.generator.asset import ObjectAsset
-from polysense.generator.cameras import sample_cameras
 from polysense.generator.config import GenerateConfig
 from polysense.generator.lights import sample_light_rig
-from polysense.generator.seeding import rng_for
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 from polysense.generator.sources import SourceItem, build_asset
 

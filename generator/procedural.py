@@ -24,9 +24,9 @@ from collections.abc import Callable
 
 import numpy as np
 import trimesh
+from polysense.core.seeding import rng_for
 from polysense.generator.asset import ObjectAsset, Part, normalization_transform
 from polysense.generator.materials import sample_material
-from polysense.generator.seeding import rng_for
 
 MeshList = list[tuple[np.ndarray, np.ndarray]]
 

@@ -16,7 +16,7 @@ import traceback
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
-from polysense.generator import dataset_format as fmt
+from polysense.core import dataset_format as fmt
 from polysense.generator.config import GenerateConfig, config_from_json
 from polysense.generator.sources import SourceItem, resolve_source
 from tqdm import tqdm

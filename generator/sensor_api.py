@@ -11,10 +11,10 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from polysense.core.cameras import Camera
+from polysense.core.seeding import rng_for
 from polysense.generator.asset import ObjectAsset
-from polysense.generator.cameras import Camera
 from polysense.generator.lights import LightRig
-from polysense.generator.seeding import rng_for
 
 #: Sensor names accepted by ``--sensors``.
 SENSOR_NAMES: tuple[str, ...] = ("rgb", "depth", "normal", "mask", "polarization", "lidar", "points")

@@ -11,7 +11,7 @@ import re
 from pathlib import Path
 
 import numpy as np
-from polysense.generator import frames
+from polysense.core import frames
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
 from polysense.generator.procedural import make_procedural_asset, procedural_uids
 

@@ -1,7 +1,7 @@
 """A set of 3D Gaussians in activated form: the currency between the network, merging, meshing and export.
 
 Frame: the first input view's OpenCV camera frame (+X right, +Y down, +Z forward), the model's world.
-Conversion to the pre-activation 3DGS PLY layout lives in :mod:`polysense.model.gaussian_ply`.
+Conversion to the pre-activation 3DGS PLY layout lives in :mod:`polysense.core.gaussian_ply`.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ Reading order (nanoGPT style, top to bottom):
    Points, normals and Gaussian rotations in view 0's frame are the own-frame ones moved by ``cam0_from_cam``
    (:func:`with_poses` recomposes them for other poses, e.g. test-time registered ones). Geometry and pose
    are separate outputs on purpose: own-frame geometry is single-view and learnable, the relative pose of
-   unposed views is the hard part and can be replaced at inference (model/view_alignment.py).
+   unposed views is the hard part and can be replaced at inference (model/reconstruction/view_alignment.py).
 6. ``num_queries`` learned 3D query tokens that cross-attend to all view tokens (and self-attend) and each
    emit ``gaussians_per_query`` Gaussians anywhere in space, placed relative to the object's anchor (the
    foreground-weighted mean of view 0's points): this is how surfaces no input view sees get Gaussians.
@@ -51,7 +51,7 @@ class ModelConfig:
     image_size: int = 64
     """Square input side in pixels (inference resizes/pads inputs to it)."""
     in_channels: int = 3
-    """Input channels: 3 (sRGB) plus extra sensor channels (see model/data.py)."""
+    """Input channels: 3 (sRGB) plus extra sensor channels (see model/training/data.py)."""
     patch: int = 8
     """Patch side in pixels (image_size / patch tokens per side)."""
     dim: int = 192
@@ -93,7 +93,7 @@ class ModelConfig:
     from the quaternion head and three predicted sigmas, as checkpoints before this option had. Nothing
     supervises the quaternion head, and the scale loss pulls all three sigmas to ~0.7 pixel footprints, so
     those Gaussians came out as isotropic blobs with a random thin axis: the merge's planarity test
-    (model/merge.py) could never pass on them, and their axes were no normals (49 deg error against 28 deg
+    (model/reconstruction/merge.py) could never pass on them, and their axes were no normals (49 deg error against 28 deg
     for the normal head)."""
 
     def __post_init__(self) -> None:

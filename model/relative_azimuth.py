@@ -1,6 +1,6 @@
 """Relative camera azimuth between views of an object: a learned two-view classifier and its synchronization.
 
-Test-time registration (model/view_alignment.py) cannot tell the relative rotation of two views from the
+Test-time registration (model/reconstruction/view_alignment.py) cannot tell the relative rotation of two views from the
 predicted geometry alone (docs/model_training.md: at the ground-truth pose its objective is often worse than
 at a wrong one). With the rotation given, the capture's look-at prior and a 1-D distance search recover most
 of what ground-truth poses give. This module supplies that rotation for object-centric orbit captures
@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from polysense.generator import frames
+from polysense.core import frames
 from torch import Tensor, nn
 
 

@@ -1,7 +1,7 @@
 """``polysense train-azimuth``: train the two-view relative-azimuth classifier (model/relative_azimuth.py).
 
 Data: generator dataset folders (RGB only is enough: ``polysense generate --sensors rgb``); only objects of the
-**train** split (``polysense.model.data.split_of``) are read, so the held-out family and uids never train. Each
+**train** split (``polysense.model.training.data.split_of``) are read, so the held-out family and uids never train. Each
 view's labels come from its ``world_from_cam``: azimuth and elevation of the camera centre about the object at
 the origin (``frames.orbit_angles_from_eye_world``). Every ordered pair of views of one object is a sample;
 its target is the azimuth difference ``az_j - az_i`` in ``bins`` classes (a Gaussian soft label of one bin's
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from polysense.generator import dataset_format, frames
+from polysense.core import dataset_format, frames
 from polysense.model.relative_azimuth import (
     AzimuthConfig,
     AzimuthPairNet,
@@ -96,7 +96,7 @@ def load_views(roots, source_px: int, max_views: int = 8, only_train: bool = Tru
     """Read the views of every object folder (``cameras.json``) under ``roots``; unreadable objects are skipped
     with a message naming them."""
     from PIL import Image
-    from polysense.model.data import DataConfig, split_of
+    from polysense.model.training.data import DataConfig, split_of
 
     imgs, boxes, az, el, obj, fam = [], [], [], [], [], []
     n_obj = 0

@@ -1,5 +1,5 @@
-"""The distribution maps generator/, model/, addon/ onto polysense.generator/.model/.addon, both in the
-editable install and in a built wheel."""
+"""The distribution maps each top-level part folder (core/, generator/, model/, addon/, bench/, demo/, cli/) onto
+polysense.<part>, both in the editable install and in a built wheel."""
 
 from __future__ import annotations
 
@@ -11,20 +11,19 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+PARTS = ("core", "generator", "model", "addon", "bench", "demo", "cli")
 
 
 def test_editable_install_maps_folders():
-    import polysense.addon
-    import polysense.generator
-    import polysense.model
+    import importlib
 
-    assert Path(polysense.generator.__file__).resolve().parent == REPO / "generator"
-    assert Path(polysense.model.__file__).resolve().parent == REPO / "model"
-    assert Path(polysense.addon.__file__).resolve().parent == REPO / "addon"
+    for part in PARTS:
+        module = importlib.import_module(f"polysense.{part}")
+        assert Path(module.__file__).resolve().parent == REPO / part, part
 
 
 def test_imports_have_no_heavy_side_effects():
-    code = ("import sys, polysense.generator.frames, polysense.generator.config, polysense.model.gaussian_ply, "
+    code = ("import sys, polysense.core.frames, polysense.generator.config, polysense.core.gaussian_ply, "
             "polysense.addon; bad = [m for m in ('bpy', 'mitsuba', 'pyrender', 'torch') if m in sys.modules]; "
             "print(bad); assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -38,15 +37,15 @@ def test_wheel_contains_and_imports_the_packages(tmp_path):
     assert r.returncode == 0, r.stderr
     wheel = next(tmp_path.glob("polysense-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
-    for must in ("polysense/generator/frames.py", "polysense/model/network.py", "polysense/addon/__init__.py",
+    for must in ("polysense/core/frames.py", "polysense/model/network.py", "polysense/model/reconstruction/reconstruct.py", "polysense/addon/__init__.py",
                  "polysense/addon/blender_manifest.toml"):
         assert must in names, must
-    assert not any(n.startswith(("generator/", "model/", "addon/", "tests/")) for n in names)
+    assert not any(n.startswith(tuple(f"{p}/" for p in (*PARTS, "tests"))) for n in names)
     target = tmp_path / "site"
     r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    code = "import polysense.generator.frames as f, polysense.model.gaussians as g; print(f.__file__); print(g.__file__)"
+    code = "import polysense.core.frames as f, polysense.model.gaussians as g; print(f.__file__); print(g.__file__)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
                        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stderr

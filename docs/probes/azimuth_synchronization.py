@@ -9,9 +9,9 @@ Usage: CLASSIFIER.safetensors [DATASET (data/eval)]"""
 import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.generator import dataset_format, frames
+from polysense.core import dataset_format, frames
 from polysense.model import relative_azimuth as ra
-from polysense.model.reconstruct import prepare_view
+from polysense.model.reconstruction.reconstruct import prepare_view
 torch.set_num_threads(2)
 
 

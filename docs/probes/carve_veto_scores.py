@@ -22,12 +22,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-from polysense.generator import dataset_format, frames
-from polysense.model import metrics as M
-from polysense.model.data import DataConfig, load_object
-from polysense.model.evaluate import _gt_mesh, held_out_objects, view_order
-from polysense.model.reconstruct import Reconstructor, model_intrinsics
-from polysense.model.silhouette import dilate_masks, inside_silhouette
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import metrics as M
+from polysense.model.training.data import DataConfig, load_object
+from polysense.model.evaluation.evaluate import _gt_mesh, held_out_objects, view_order
+from polysense.model.reconstruction.reconstruct import Reconstructor, model_intrinsics
+from polysense.model.reconstruction.silhouette import dilate_masks, inside_silhouette
 
 
 def auc(score: np.ndarray, good: np.ndarray) -> float:

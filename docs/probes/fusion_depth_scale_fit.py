@@ -6,7 +6,8 @@ import sys, warnings, dataclasses; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
-from polysense.model import evaluate as E, reconstruct as R, view_alignment as va
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, view_alignment as va
 trim = float(sys.argv[1]); out_dir = sys.argv[2]
 orig = R.with_poses
 def wp(out, T):

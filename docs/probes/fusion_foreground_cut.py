@@ -3,7 +3,9 @@ polysense eval on data/eval). Usage: THR OUT."""
 import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import torch, dataclasses
-from polysense.model import evaluate as E, reconstruct as R, network as N
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R
+from polysense.model import network as N
 thr = float(sys.argv[1])
 orig = N.pixel_gaussian_set
 def pgs(out, item=0, include_queries=True, min_opacity=0.0):

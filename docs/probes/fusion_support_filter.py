@@ -6,7 +6,7 @@ nothing. Runs `polysense eval` with it; arguments are eval's
 import sys
 
 import numpy as np
-import polysense.model.merge as M
+import polysense.model.reconstruction.merge as M
 import torch
 from scipy.spatial import cKDTree
 
@@ -30,5 +30,5 @@ def support_filter(g, footprints=1.0, ref_min_opacity=0.1, k=16):
     return g.index(torch.from_numpy(keep))
 
 M.consistency_filter = support_filter
-from polysense.model import evaluate
+from polysense.model.evaluation import evaluate
 raise SystemExit(evaluate.cli_main(sys.argv[1:]))

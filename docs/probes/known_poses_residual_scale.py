@@ -1,12 +1,13 @@
 """Probe: the trimmed 3D residual of each view against view 0 + queries ("v0+q") and against all other views
 ("all") with ground-truth poses whose translations are scaled by 0.70..1.30: where it is lowest (8 views,
-12 data/eval objects). Quoted in model/known_poses.py."""
+12 data/eval objects). Quoted in model/reconstruction/known_poses.py."""
 import warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
-from polysense.generator import dataset_format, frames
-from polysense.model import evaluate as E, reconstruct as R, known_poses as kp
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, known_poses as kp
 torch.set_num_threads(2)
 rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
 grid = np.round(np.arange(0.70, 1.31, 0.05), 2)

@@ -3,7 +3,8 @@ fitted ("auto"): F@0.05 at 1 / 2 / 4 / 8 views. Usage: SCALE|auto N_OBJECTS."""
 import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.model import evaluate as E, reconstruct as R
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R
 torch.set_num_threads(2)
 mode = sys.argv[1]; n = int(sys.argv[2])
 rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")

@@ -3,8 +3,9 @@ unscaled and in units 3.7x too large: the factor found (true: 1), 4 views per ob
 import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.generator import dataset_format
-from polysense.model import evaluate as E, reconstruct as R, known_poses as kp
+from polysense.core import dataset_format
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, known_poses as kp
 torch.set_num_threads(2)
 rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")
 rows = []

@@ -1,10 +1,11 @@
 import sys, warnings, time; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.generator import dataset_format, frames
-from polysense.model import evaluate as E, reconstruct as R, metrics as M
-from polysense.model.mesh_extract import MeshConfig, extract_mesh, extract_mesh_from_gaussians
-from polysense.model.data import DataConfig, load_object
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import evaluate as E, metrics as M
+from polysense.model.reconstruction import reconstruct as R
+from polysense.model.reconstruction.mesh_extract import MeshConfig, extract_mesh, extract_mesh_from_gaussians
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 rec = R.Reconstructor(sys.argv[1], reference="first")
 res = {}

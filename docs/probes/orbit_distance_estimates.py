@@ -3,9 +3,10 @@
 import warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.generator import dataset_format
-from polysense.model import evaluate as E, reconstruct as R
-from polysense.model.data import DataConfig, load_object
+from polysense.core import dataset_format
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
 rows = []

@@ -4,9 +4,10 @@ against predicting the training mean. Usage: CK."""
 import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
-from polysense.generator import dataset_format
-from polysense.model import checkpoint as C, evaluate as E
-from polysense.model.data import DataConfig, load_object
+from polysense.core import dataset_format
+from polysense.model import checkpoint as C
+from polysense.model.evaluation import evaluate as E
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 model, cfg = C.load_model(sys.argv[1], "cpu")
 feats = {}

@@ -2,8 +2,8 @@ import warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from polysense.model import checkpoint as ckpt
-from polysense.model.data import DataConfig, load_object, make_item
-from polysense.generator import dataset_format
+from polysense.model.training.data import DataConfig, load_object, make_item
+from polysense.core import dataset_format
 torch.set_num_threads(2)
 m, cfg = ckpt.load_model(None)
 feats = {}

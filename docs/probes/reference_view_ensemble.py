@@ -15,9 +15,9 @@ import dataclasses
 from pathlib import Path
 
 import torch
-from polysense.model.evaluate import EvalConfig, run_eval
+from polysense.model.evaluation.evaluate import EvalConfig, run_eval
 from polysense.model.network import ReconOutput, pixel_gaussian_set
-from polysense.model.reconstruct import Reconstructor
+from polysense.model.reconstruction.reconstruct import Reconstructor
 
 PER_VIEW = ("points_own", "normals_own", "pixel_quats_own_wxyz", "points_cam0", "confidence", "normals_cam0", "fg_logit",
             "pixel_scales", "pixel_quats_wxyz", "pixel_opacity", "pixel_rgb", "focal_frac")

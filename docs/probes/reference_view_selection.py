@@ -5,7 +5,7 @@ only input, shipped checkpoint). For N = 1, 2, 4, 8 (the first N views of the ev
 the mean F@0.05 of: view 0 (the first input), the best and the worst of the N (oracles), the view with the
 largest predicted foreground, the view with the lowest mirror distance alone, the medoid of the shape distances
 alone (ties: more foreground), and the view ``Reconstructor(reference="consensus")`` chooses (its own ``_consensus_order`` on those N views: mean shape
-distance + mirror distance, model/reference_view.py). Selection only: the chosen view's single-view
+distance + mirror distance, model/reconstruction/reference_view.py). Selection only: the chosen view's single-view
 reconstruction, without fusing the others (``polysense eval`` scores the fused result). Also: the within-object
 rank correlation of the foreground size and of the mirror distance with F@0.05, and the rule's selection and
 time for a few ``ReferenceConfig`` settings (time: the whole choice, network passes and merges included).
@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from polysense.generator import dataset_format
-from polysense.model import evaluate as E
-from polysense.model import reference_view as rv
-from polysense.model.reconstruct import Reconstructor, prepare_view
+from polysense.core import dataset_format
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reference_view as rv
+from polysense.model.reconstruction.reconstruct import Reconstructor, prepare_view
 from scipy.stats import spearmanr
 
 

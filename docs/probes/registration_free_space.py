@@ -8,10 +8,11 @@ import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
-from polysense.generator import frames
-from polysense.model import evaluate as E, reconstruct as R, view_alignment as va
-from polysense.model.silhouette import project_to_pixels
-from polysense.model.data import DataConfig, load_object
+from polysense.core import frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, view_alignment as va
+from polysense.model.reconstruction.silhouette import project_to_pixels
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 ck, w_fs, tol = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 nobj = int(sys.argv[4]) if len(sys.argv) > 4 else 27

@@ -19,8 +19,9 @@ import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
-from polysense.generator import dataset_format, frames
-from polysense.model import evaluate as E, reconstruct as R, view_alignment as va
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, view_alignment as va
 torch.set_num_threads(2)
 mode, fusion, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")

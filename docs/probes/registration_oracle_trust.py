@@ -6,14 +6,15 @@ import sys, json, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
-from polysense.generator import frames
-from polysense.model import evaluate as E, reconstruct as R
-from polysense.model.data import DataConfig, load_object
+from polysense.core import frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 ck, thr, nobj = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 mode = sys.argv[4] if len(sys.argv) > 4 else "oracle"
 fusion = sys.argv[5] if len(sys.argv) > 5 else "filter"
-from polysense.model.view_alignment import AlignConfig
+from polysense.model.reconstruction.view_alignment import AlignConfig
 sw = float(sys.argv[6]) if len(sys.argv) > 6 else 1.0
 rec = R.Reconstructor(ck, align_config=AlignConfig(silhouette_weight=sw), consistency_footprints=0.0 if fusion != "filter" else 2.0, carve_estimated_poses=fusion == "carve", reference="first")
 cur = {}

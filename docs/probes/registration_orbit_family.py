@@ -4,10 +4,11 @@ import sys, warnings, time; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
-from polysense.generator import dataset_format, frames
-from polysense.model import evaluate as E, reconstruct as R, view_alignment as va
-from polysense.model.silhouette import dilate_masks
-from polysense.model.data import DataConfig, load_object
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, view_alignment as va
+from polysense.model.reconstruction.silhouette import dilate_masks
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 NV = int(sys.argv[1]); W_RES = float(sys.argv[2]); NOBJ = int(sys.argv[3]) if len(sys.argv) > 3 else 27
 rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")

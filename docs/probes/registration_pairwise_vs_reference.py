@@ -2,10 +2,11 @@ import sys, warnings, time; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch, dataclasses
 from scipy.spatial import cKDTree
-from polysense.generator import dataset_format, frames
-from polysense.model import evaluate as E, reconstruct as R, view_alignment as va
-from polysense.model.silhouette import dilate_masks
-from polysense.model.data import DataConfig, load_object
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R, view_alignment as va
+from polysense.model.reconstruction.silhouette import dilate_masks
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(1)
 rec = R.Reconstructor(sys.argv[1], align_views=True, reference="first")
 rec_net = R.Reconstructor(sys.argv[1], align_views=False, reference="first")

@@ -9,9 +9,9 @@ import numpy as np
 from pathlib import Path
 from skimage.feature import SIFT, match_descriptors
 from skimage.color import rgb2gray
-from polysense.generator import dataset_format, frames
-from polysense.generator.exr_io import read_depth_exr
-from polysense.model.image_io import load_image
+from polysense.core import dataset_format, frames
+from polysense.core.exr_io import read_depth_exr
+from polysense.core.image_io import load_image
 
 def rigid_umeyama(a, b):
     ca, cb = a.mean(0), b.mean(0)
@@ -40,7 +40,7 @@ def lift(kp_rc, depth, K):
     r, c = kp_rc[:, 0], kp_rc[:, 1]
     ri, ci = np.clip(np.round(r).astype(int), 0, depth.shape[0]-1), np.clip(np.round(c).astype(int), 0, depth.shape[1]-1)
     z = depth[ri, ci]
-    x = (c + 0.5 - K[0, 2]) / K[0, 0] * z  # pixel centres at +0.5 (generator/frames.py)
+    x = (c + 0.5 - K[0, 2]) / K[0, 0] * z  # pixel centres at +0.5 (core/frames.py)
     y = (r + 0.5 - K[1, 2]) / K[1, 1] * z
     return np.stack([x, y, z], 1), np.isfinite(z) & (z > 0)
 

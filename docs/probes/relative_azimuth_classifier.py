@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np, torch, torch.nn as nn, torch.nn.functional as F
 from PIL import Image
 from safetensors.torch import save_file
-from polysense.generator import dataset_format
-from polysense.model.data import DataConfig, split_of
+from polysense.core import dataset_format
+from polysense.model.training.data import DataConfig, split_of
 import json
 torch.set_num_threads(2); torch.manual_seed(0)
 BINS = 24

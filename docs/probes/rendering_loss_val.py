@@ -1,4 +1,4 @@
-"""Probe: the rendering term (LossConfig.render, model/gaussian_render.py) and the geometric validation terms of
+"""Probe: the rendering term (LossConfig.render, model/reconstruction/gaussian_render.py) and the geometric validation terms of
 checkpoints on the held-out split of data/train (16 objects, 4 fixed views, as `polysense train` validates),
 whether or not they were trained with it. Usage: CK [CK ...] (fourth session: the shipped checkpoint and
 runs/ft_ctrl/model.safetensors, runs/ft_render/model.safetensors)."""
@@ -7,8 +7,8 @@ import sys
 
 import torch
 from polysense.model import checkpoint as ckpt
-from polysense.model.data import ObjectDataset
-from polysense.model.train import preset, validate
+from polysense.model.training.data import ObjectDataset
+from polysense.model.training.train import preset, validate
 
 torch.set_num_threads(2)
 cfg = preset("cpu")

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from polysense.model.evaluate import EvalConfig, run_eval
-from polysense.model.reconstruct import _MIN_CARVE_PIXELS, Reconstructor, model_intrinsics
-from polysense.model.silhouette import dilate_masks, inside_silhouette
+from polysense.model.evaluation.evaluate import EvalConfig, run_eval
+from polysense.model.reconstruction.reconstruct import _MIN_CARVE_PIXELS, Reconstructor, model_intrinsics
+from polysense.model.reconstruction.silhouette import dilate_masks, inside_silhouette
 
 
 class RobustCarveReconstructor(Reconstructor):

@@ -2,10 +2,11 @@ import sys, warnings; warnings.filterwarnings("ignore")
 from pathlib import Path
 import numpy as np, torch
 from scipy import ndimage
-from polysense.generator import dataset_format, frames
-from polysense.model import evaluate as E, reconstruct as R
-from polysense.model.silhouette import dilate_masks, project_to_pixels
-from polysense.model.data import DataConfig, load_object
+from polysense.core import dataset_format, frames
+from polysense.model.evaluation import evaluate as E
+from polysense.model.reconstruction import reconstruct as R
+from polysense.model.reconstruction.silhouette import dilate_masks, project_to_pixels
+from polysense.model.training.data import DataConfig, load_object
 torch.set_num_threads(2)
 rec = R.Reconstructor(sys.argv[1], reference="first")
 NV = int(sys.argv[2])

@@ -26,7 +26,7 @@ def install(zip_path: str):
     assert result == {"FINISHED"}, result
     mod = importlib.import_module(MODULE)
     assert hasattr(bpy.types.Scene, "polysense"), "add-on not registered"
-    gp = importlib.import_module("polysense.model.gaussian_ply")
+    gp = importlib.import_module("polysense.core.gaussian_ply")
     assert "extensions" in gp.__file__, f"polysense must come from the bundled wheel, got {gp.__file__}"
     return mod
 
@@ -54,9 +54,9 @@ def attr(mesh, name, width=1, key="value", dtype=np.float32):
 
 def check_import_export(zip_path, ply_path, out_path, degree):
     import plyfile
-    from polysense.generator import frames
 
     install(zip_path)
+    from polysense.core import frames  # after install: polysense.core must come from the bundled wheel
     assert bpy.ops.polysense.import_gaussian_ply(filepath=ply_path) == {"FINISHED"}
     obj = bpy.context.active_object
     mesh = obj.data
@@ -206,9 +206,9 @@ def check_render(zip_path, ply_path, png_path):
 def check_reconstruction_import(zip_path, out_dir, bad_dir):
     from bpy_extras.object_utils import world_to_camera_view
     from mathutils import Vector
-    from polysense.generator import frames
 
     install(zip_path)
+    from polysense.core import frames  # after install (see check_import_export)
     mod = importlib.import_module(MODULE + ".reconstruction_import")
     before = data_counts()
     try:

@@ -18,8 +18,8 @@ import numpy as np
 import plyfile
 import pytest
 from conftest import require
-from polysense.generator import frames
-from polysense.model import gaussian_ply as gp
+from polysense.core import frames
+from polysense.core import gaussian_ply as gp
 
 pytestmark = pytest.mark.blender
 DRIVER = Path(__file__).with_name("blender_driver.py")
@@ -177,9 +177,9 @@ def test_reconstruct_operator_end_to_end(tmp_path, ext_zip):
     if importlib.util.find_spec("torch") is None:
         pytest.skip("torch not installed")
     try:
-        importlib.import_module("polysense.model.reconstruct")
+        importlib.import_module("polysense.model.reconstruction.reconstruct")
     except ImportError as exc:
-        pytest.skip(f"polysense.model.reconstruct not importable yet: {exc}")
+        pytest.skip(f"polysense.model.reconstruction.reconstruct not importable yet: {exc}")
     checkpoint = _checkpoint(tmp_path)
     images = _render_input_views(tmp_path)
     out = run_check(tmp_path, "reconstruct_e2e", ext_zip, tmp_path / "recon", checkpoint, sys.executable, *images,
@@ -253,7 +253,7 @@ def test_readme_figure_script_renders(tmp_path, rng):
     _synthetic_reconstruction(recon, rng)
     png = tmp_path / "fig.png"
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "user")}
-    proc = subprocess.run([sys.executable, str(REPO / "addon" / "render_readme_figure.py"), str(recon), "--out", str(png),
+    proc = subprocess.run([sys.executable, "-m", "polysense.demo.render_readme_figure", str(recon), "--out", str(png),
                            "--size", "32", "--samples", "2"], env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     img = np.asarray(Image.open(png).convert("RGB"), dtype=np.float64) / 255.0

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import require
-from polysense.generator import exr_io, frames
+from polysense.core import exr_io, frames
+from polysense.core.cameras import Camera, CameraConfig, sample_cameras
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
-from polysense.generator.cameras import Camera, CameraConfig, sample_cameras
 from polysense.generator.lights import LightConfig, sample_light_rig
 from polysense.generator.sensor_api import SensorContext
 

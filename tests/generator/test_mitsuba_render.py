@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import require
-from polysense.generator import frames
+from polysense.core import frames
+from polysense.core.cameras import Camera
+from polysense.core.exr_io import read_exr
 from polysense.generator import mitsuba_render as mr
 from polysense.generator import polarization as pol
 from polysense.generator.asset import Material, ObjectAsset, Part
-from polysense.generator.cameras import Camera
-from polysense.generator.exr_io import read_exr
 from polysense.generator.lights import Light, LightRig
 from polysense.generator.sensor_api import SensorContext
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import require
-from polysense.generator import dataset_format as fmt
-from polysense.generator import exr_io, frames
+from polysense.core import dataset_format as fmt
+from polysense.core import exr_io, frames
 from polysense.generator.config import GenerateConfig, RunConfig
 from polysense.generator.object_pipeline import generate_object
 from polysense.generator.sources import SourceItem, file_uid

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from polysense.generator import dataset_format as fmt
-from polysense.generator import frames
+from polysense.core import dataset_format as fmt
+from polysense.core import frames
 from polysense.generator.config import GenerateConfig, RunConfig
 from polysense.generator.runner import run
 
@@ -143,7 +143,7 @@ def test_worker_crash_is_recorded_and_run_continues(tmp_path):
 
 def test_sigkill_and_restart_loses_nothing(tmp_path):
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "polysense.generator.cli", "generate", "--out", str(out), "--count", "6",
+    cmd = [sys.executable, "-m", "polysense.cli", "generate", "--out", str(out), "--count", "6",
            "--views", "2", "--resolution", "16", "--sensors", "points", "--no-write-glb", "--run.workers", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120

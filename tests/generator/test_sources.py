@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from polysense.generator import cameras, frames, procedural
+from polysense.core import cameras, frames
+from polysense.generator import procedural
 from polysense.generator.asset import MATERIAL_CATEGORIES
 from polysense.generator.sources import file_uid, load_file_asset, resolve_source
 

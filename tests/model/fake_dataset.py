@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from polysense.generator import dataset_format, exr_io, frames
-from polysense.generator.cameras import CameraConfig, sample_cameras
+from polysense.core import dataset_format, exr_io, frames
+from polysense.core.cameras import CameraConfig, sample_cameras
 
 
 def _normalize(mesh: trimesh.Trimesh) -> trimesh.Trimesh:

@@ -10,10 +10,10 @@ import torch
 from conftest import require
 from fake_dataset import write_fake_dataset
 from polysense.model import checkpoint as ckpt
-from polysense.model.evaluate import EvalConfig, cli_main, held_out_objects, run_eval, view_order
+from polysense.model.evaluation.evaluate import EvalConfig, cli_main, held_out_objects, run_eval, view_order
 from polysense.model.network import ReconNet
-from polysense.model.reconstruct import Reconstructor
-from polysense.model.train import preset
+from polysense.model.reconstruction.reconstruct import Reconstructor
+from polysense.model.training.train import preset
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +96,7 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
 
 
 def test_diagnose_views_table(dataset, tmp_path):
-    from polysense.model import diagnose_views as D
+    from polysense.model.evaluation import diagnose_views as D
 
     torch.manual_seed(0)
     path = ckpt.save_model(tmp_path / "m.safetensors", ReconNet(preset("tiny").model))

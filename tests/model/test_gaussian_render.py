@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from polysense.generator import frames
-from polysense.model.gaussian_render import RenderConfig, render_gaussians, render_gaussians_reference
+from polysense.core import frames
 from polysense.model.gaussians import covariances_from_scales_quats
+from polysense.model.reconstruction.gaussian_render import RenderConfig, render_gaussians, render_gaussians_reference
 
 
 def _camera(width: int, height: int, f: float = 20.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,7 +42,7 @@ def test_matches_loop_twin():
 
 def test_projected_footprint_and_position():
     """An isotropic Gaussian on the optical axis at z = 2: peak at the principal point (pixel-centre
-    convention of generator/frames.py), 2D sigma = f sigma / z (plus the dilation)."""
+    convention of core/frames.py), 2D sigma = f sigma / z (plus the dilation)."""
     f, z, sigma, op = 40.0, 2.0, 0.1, 0.8
     W = H = 41
     K = torch.tensor([[f, 0, 20.5], [0, f, 20.5], [0, 0, 1.0]], dtype=torch.float64)  # centre of pixel (20, 20)
@@ -91,7 +91,7 @@ def test_nothing_in_front_gives_background():
 
 
 def test_posed_camera_follows_the_frames_conventions():
-    """A camera looking at the origin from (2, 1, 1) (world_from_cam from generator/frames.py): the rendered
+    """A camera looking at the origin from (2, 1, 1) (world_from_cam from core/frames.py): the rendered
     peak of a small Gaussian sits where frames.project_points_cv puts its centre, and the twin agrees."""
     wfc = frames.look_at_world_from_cam_cv(np.array([2.0, 1.0, 1.0]), np.zeros(3))
     centre = np.array([[0.1, -0.05, 0.08]])
@@ -107,7 +107,7 @@ def test_posed_camera_follows_the_frames_conventions():
 
 
 def test_select_renderer_on_the_cpu():
-    from polysense.model.gaussian_render import gsplat_usable, select_renderer
+    from polysense.model.reconstruction.gaussian_render import gsplat_usable, select_renderer
 
     assert not gsplat_usable("cpu")
     assert select_renderer("auto", "cpu") is render_gaussians
@@ -119,7 +119,7 @@ def test_select_renderer_on_the_cpu():
 
 
 def _gsplat_on_cuda() -> bool:
-    from polysense.model.gaussian_render import gsplat_usable
+    from polysense.model.reconstruction.gaussian_render import gsplat_usable
 
     return torch.cuda.is_available() and gsplat_usable("cuda")
 
@@ -128,7 +128,7 @@ def _gsplat_on_cuda() -> bool:
 def test_gsplat_backend_matches_the_torch_renderer():
     """Same scene, posed camera: gsplat against the dense torch rasterizer, up to gsplat's 3-sigma culling and
     alpha thresholds."""
-    from polysense.model.gaussian_render import render_gaussians_gsplat
+    from polysense.model.reconstruction.gaussian_render import render_gaussians_gsplat
 
     means, cov, colors, opac = _random_scene(40, 3)
     T = torch.tensor(frames.look_at_world_from_cam_cv(np.array([0.3, -0.2, -0.5]), np.array([0.0, 0.0, 2.0]), (0.0, -1.0, 0.0)))

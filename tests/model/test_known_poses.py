@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from polysense.generator import dataset_format, frames
-from polysense.generator.cameras import Camera
-from polysense.model import known_poses as kp
+from polysense.core import dataset_format, frames
+from polysense.core.cameras import Camera
+from polysense.model.reconstruction import known_poses as kp
 
 
 def _cameras(n: int = 3, radius: float = 2.0) -> list[Camera]:

@@ -2,7 +2,7 @@
 
 import torch
 from polysense.model.gaussians import quat_wxyz_to_matrix
-from polysense.model.losses import rotation_geodesic
+from polysense.model.training.losses import rotation_geodesic
 
 
 def test_geodesic_angle_values():

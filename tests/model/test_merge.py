@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from polysense.generator import frames
-from polysense.model import bench_merge as B
-from polysense.model import metrics as M
+from polysense.bench import bench_merge as B
+from polysense.core import frames
+from polysense.model.evaluation import metrics as M
 from polysense.model.gaussians import GaussianSet
-from polysense.model.merge import (
+from polysense.model.reconstruction.merge import (
     IncrementalMerger,
     MergeConfig,
     apply_budget,
@@ -260,7 +260,7 @@ def test_empty_and_config_errors():
 def test_consistency_filter_matches_reference_and_drops_misplaced_views():
     import torch
     from polysense.model.gaussians import GaussianSet
-    from polysense.model.merge import consistency_filter, consistency_filter_reference
+    from polysense.model.reconstruction.merge import consistency_filter, consistency_filter_reference
 
     gen = torch.Generator().manual_seed(0)
     n = 300
@@ -281,7 +281,7 @@ def test_consistency_filter_matches_reference_and_drops_misplaced_views():
 def test_closed_form_eigenvalues_match_eigvalsh():
     """merge.sym3_eigvals_extremes (the fast path's eigenvalues) against numpy's eigvalsh, including the
     degenerate cases the merge meets: isotropic, rank-1 (a single surfel normal n n^T) and flat covariances."""
-    from polysense.model.merge import sym3_eigvals_extremes
+    from polysense.model.reconstruction.merge import sym3_eigvals_extremes
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(500, 3, 3))

@@ -5,12 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import require
-from polysense.generator import frames
-from polysense.model import bench_merge as B
-from polysense.model import metrics as M
+from polysense.bench import bench_merge as B
+from polysense.core import frames
+from polysense.model.evaluation import metrics as M
 from polysense.model.gaussians import GaussianSet
-from polysense.model.merge import merge_gaussians
-from polysense.model.mesh_extract import MeshConfig, TSDFVolume, extract_mesh, extract_mesh_from_gaussians, write_mesh
+from polysense.model.reconstruction.merge import merge_gaussians
+from polysense.model.reconstruction.mesh_extract import (
+    MeshConfig,
+    TSDFVolume,
+    extract_mesh,
+    extract_mesh_from_gaussians,
+    write_mesh,
+)
 
 RES = 64
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from polysense.model import bench_merge as B
-from polysense.model import metrics as M
+from polysense.bench import bench_merge as B
+from polysense.model.evaluation import metrics as M
 from polysense.model.gaussians import GaussianSet
 from scipy.spatial.transform import Rotation
 

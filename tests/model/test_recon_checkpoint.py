@@ -8,7 +8,7 @@ import pytest
 import torch
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ReconNet
-from polysense.model.train import preset
+from polysense.model.training.train import preset
 
 
 def _model() -> ReconNet:

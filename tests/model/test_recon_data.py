@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 import torch
 from fake_dataset import write_fake_dataset
-from polysense.generator import frames
-from polysense.model.data import DataConfig, ObjectDataset, collate, load_object, make_item, resize_area, split_of
+from polysense.core import frames
+from polysense.model.training.data import (
+    DataConfig,
+    ObjectDataset,
+    collate,
+    load_object,
+    make_item,
+    resize_area,
+    split_of,
+)
 
 
 @pytest.fixture(scope="module")

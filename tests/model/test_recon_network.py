@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from polysense.generator import frames
+from polysense.core import frames
 from polysense.model.network import (
     ModelConfig,
     ReconNet,
@@ -16,7 +16,7 @@ from polysense.model.network import (
     surfel_quats_wxyz,
     with_poses,
 )
-from polysense.model.train import preset
+from polysense.model.training.train import preset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -12,8 +12,8 @@ from fake_dataset import write_fake_dataset
 from PIL import Image
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ReconNet
-from polysense.model.reconstruct import Reconstructor, cli_main, prepare_view, reconstruct_files
-from polysense.model.train import preset
+from polysense.model.reconstruction.reconstruct import Reconstructor, cli_main, prepare_view, reconstruct_files
+from polysense.model.training.train import preset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -63,7 +63,7 @@ def test_cli_writes_valid_ply_cameras_report(setup, tmp_path, capsys):
 def test_consensus_reference_equals_that_view_given_first(setup, monkeypatch):
     """Bookkeeping of the reference choice (forced to input 2 here): the result equals a reconstruction with that
     image passed first and ``reference="first"``, with every per-view field back in input order."""
-    from polysense.model import reference_view as rv
+    from polysense.model.reconstruction import reference_view as rv
 
     root, path = setup
     imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
@@ -227,7 +227,7 @@ def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
 
 
 def test_bench_add_views_times_both_modes(setup, tmp_path):
-    from polysense.model.bench_model import bench_add_views
+    from polysense.bench.bench_model import bench_add_views
 
     _, path = setup
     model, _ = ckpt.load_model(path)
@@ -238,8 +238,8 @@ def test_bench_add_views_times_both_modes(setup, tmp_path):
 
 def test_known_poses_replace_registration(setup, tmp_path, capsys):
     """--poses: the file's poses (relative to view 0) are the written cameras; the scale is reported."""
-    from polysense.generator import dataset_format
-    from polysense.model import known_poses
+    from polysense.core import dataset_format
+    from polysense.model.reconstruction import known_poses
 
     root, path = setup
     obj = root / "fake-box-000"
@@ -275,9 +275,9 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
 def test_mesh_fuses_only_the_reference_depth_with_registered_poses(setup, monkeypatch):
     """Registered poses: the mesh's TSDF takes the reference view's depth alone (``registered_views`` restores
     every placed view); given poses: every view. Checked on the arrays handed to ``extract_mesh``."""
-    from polysense.generator import dataset_format
-    from polysense.model import known_poses, mesh_extract
-    from polysense.model.reconstruct import result_mesh
+    from polysense.core import dataset_format
+    from polysense.model.reconstruction import known_poses, mesh_extract
+    from polysense.model.reconstruction.reconstruct import result_mesh
 
     root, path = setup
     obj = root / "fake-box-000"

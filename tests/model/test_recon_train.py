@@ -11,10 +11,10 @@ import pytest
 import torch
 from fake_dataset import write_fake_dataset
 from polysense.model import checkpoint as ckpt
-from polysense.model.data import ObjectDataset, collate
-from polysense.model.losses import compute_losses
 from polysense.model.network import ReconNet
-from polysense.model.train import StepBatchSampler, cli_main, lr_at, preset, train
+from polysense.model.training.data import ObjectDataset, collate
+from polysense.model.training.losses import compute_losses
+from polysense.model.training.train import StepBatchSampler, cli_main, lr_at, preset, train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -98,10 +98,10 @@ def _ddp_worker(rank: int, world: int, port: int, cfg_json: str, out_dir: str) -
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
                       LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    from polysense.model.data import DataConfig
-    from polysense.model.losses import LossConfig
     from polysense.model.network import ModelConfig
-    from polysense.model.train import TrainConfig
+    from polysense.model.training.data import DataConfig
+    from polysense.model.training.losses import LossConfig
+    from polysense.model.training.train import TrainConfig
 
     d = json.loads(cfg_json)
     cfg = TrainConfig(**{**d, "data_roots": tuple(d["data_roots"]), "model": ModelConfig(**d["model"]),
@@ -125,7 +125,7 @@ def test_ddp_two_gloo_processes_end_identical(fake_root, tmp_path):
     assert r0["world_size"] == r1["world_size"] == 2 and r0["final_step"] == r1["final_step"] == 2
     assert r0["digest"] == r1["digest"]
     torch.manual_seed(cfg.seed)
-    assert r0["digest"] != __import__("polysense.model.train", fromlist=["weights_digest"]).weights_digest(ReconNet(cfg.model))
+    assert r0["digest"] != __import__("polysense.model.training.train", fromlist=["weights_digest"]).weights_digest(ReconNet(cfg.model))
 
 
 def test_torchrun_command_line_two_processes(fake_root, tmp_path):
@@ -137,7 +137,7 @@ def test_torchrun_command_line_two_processes(fake_root, tmp_path):
     torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
     assert torchrun, "torchrun not found beside the Python interpreter"
     run_dir = tmp_path / "tr"
-    cmd = [torchrun, "--standalone", "--nproc-per-node", "2", "-m", "polysense.model.train", "--preset", "tiny",
+    cmd = [torchrun, "--standalone", "--nproc-per-node", "2", "-m", "polysense.model.training.train", "--preset", "tiny",
            "--data-roots", str(fake_root), "--run-dir", str(run_dir), "--steps", "2", "--val-every", "0",
            "--ckpt-every", "2", "--threads", "1", "--device", "cpu", "--no-progress"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -148,7 +148,7 @@ def test_torchrun_command_line_two_processes(fake_root, tmp_path):
 
 
 def test_optional_rendering_loss_trains_and_is_off_by_default(fake_root):
-    """LossConfig.render > 0 adds the splatting term (model/gaussian_render.py); fitting one scene lowers it
+    """LossConfig.render > 0 adds the splatting term (model/reconstruction/gaussian_render.py); fitting one scene lowers it
     (measured 0.17 -> 0.07 in 150 steps); by default it is not computed at all."""
     cfg = preset("tiny")
     ds = ObjectDataset(fake_root, cfg.data, "train")

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from polysense.generator import frames
-from polysense.model import reference_view as rv
+from polysense.core import frames
+from polysense.model.reconstruction import reference_view as rv
 
 
 def _box(rng, n=200, dims=(1.0, 0.5, 0.25)):

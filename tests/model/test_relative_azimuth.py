@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 from fake_dataset import write_fake_dataset
-from polysense.generator import frames
-from polysense.generator.cameras import CameraConfig, sample_cameras
+from polysense.core import frames
+from polysense.core.cameras import CameraConfig, sample_cameras
 from polysense.model import relative_azimuth as ra
-from polysense.model import silhouette as sil
-from polysense.model import view_alignment as va
+from polysense.model.reconstruction import silhouette as sil
+from polysense.model.reconstruction import view_alignment as va
 from test_silhouette import _K, _asymmetric_mesh, _view
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -203,7 +203,7 @@ def test_train_azimuth_names_an_empty_root(tmp_path):
 def test_reconstruct_with_the_azimuth_classifier(trained, tmp_path):
     """The shipped reconstruction checkpoint (a random one predicts no foreground to register) with the
     classifier trained above: views 1 and 2 are placed by the look-at search over its hypotheses."""
-    from polysense.model.reconstruct import Reconstructor
+    from polysense.model.reconstruction.reconstruct import Reconstructor
 
     cfg, _ = trained
     root = cfg.data_roots[0]
@@ -216,7 +216,7 @@ def test_reconstruct_with_the_azimuth_classifier(trained, tmp_path):
 
 
 def test_reconstruct_cli_names_a_bad_azimuth_checkpoint(trained, tmp_path, capsys):
-    from polysense.model.reconstruct import cli_main
+    from polysense.model.reconstruction.reconstruct import cli_main
 
     cfg, _ = trained
     img = sorted((next(p for p in cfg.data_roots[0].iterdir() if p.is_dir()) / "rgb").glob("*.png"))[0]

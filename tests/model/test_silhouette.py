@@ -1,12 +1,12 @@
-"""Silhouette consistency (model/silhouette.py) and silhouette-scored view registration on ray-cast views."""
+"""Silhouette consistency (model/reconstruction/silhouette.py) and silhouette-scored view registration on ray-cast views."""
 
 import numpy as np
 import trimesh
-from polysense.generator import frames
-from polysense.generator.cameras import Camera
+from polysense.core import frames
+from polysense.core.cameras import Camera
 from polysense.generator.geometry_render import raycast_view
-from polysense.model import silhouette as sil
-from polysense.model import view_alignment as va
+from polysense.model.reconstruction import silhouette as sil
+from polysense.model.reconstruction import view_alignment as va
 
 S = 32
 

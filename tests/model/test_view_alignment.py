@@ -2,8 +2,8 @@
 
 import numpy as np
 import trimesh
-from polysense.generator import frames
-from polysense.model import view_alignment as va
+from polysense.core import frames
+from polysense.model.reconstruction import view_alignment as va
 from scipy.spatial import cKDTree
 
 

@@ -1,0 +1,138 @@
+"""Known camera poses for ``polysense reconstruct --poses FILE``: an option on top of the pose-free model.
+
+The network never needs poses; when a user has them (the generator's ``cameras.json``, Blender cameras exported
+as nerfstudio ``transforms.json``, a photogrammetry solve), they replace the test-time registration, the
+views are carved against each other's silhouettes, and every added view adds surface (the evaluation's
+``--oracle-poses`` rows measure that path).
+
+* :func:`read_world_from_cam` reads a polysense ``cameras.json`` (OpenCV ``world_from_cam``) or a nerfstudio
+  ``transforms.json`` (OpenGL camera-to-world ``transform_matrix``) and matches every input image to one view
+  by file path: a relative path in the file resolves against the file's folder; an image whose resolved path
+  is not listed matches by file name when exactly one view has that name.
+* :func:`relative_poses` turns them into ``cam0_from_cam`` (view 0's OpenCV frame, the output frame).
+* The model predicts geometry at the scale of its training objects (largest side 1), so poses in those units
+  (``--poses-scale 1``, the default) fit as they are; poses in other units take a known factor
+  (``--poses-scale 0.25``). For a solve of unknown scale (photogrammetry), ``--poses-scale auto`` runs
+  :func:`fit_translation_scale`: the factor on every translation that best makes each view's predicted points
+  fall inside view 0's predicted silhouette and view 0's (plus the query Gaussians) inside the view's, on a
+  log grid. It is a fallback, and a measured one (shipped checkpoint, 27 data/eval objects, ground-truth
+  poses): it recovers the same factor whatever the file's unit (the fit on poses scaled by 3.7 matched the
+  unscaled fit within 3 % on 12 objects), but lands at 0.86-0.98 of the true factor, because the predicted
+  silhouettes and depths are themselves a few per cent off. A 3D residual criterion lands at 0.80-0.95
+  (docs/probes/known_poses_residual_scale.py), so the
+  bias is in the predictions, not the criterion. F@0.05 at 1 / 2 / 4 / 8 views was
+  0.658 / 0.628 / 0.624 / 0.662 with it, against 0.658 / 0.641 / 0.688 / 0.713 at the true factor.
+
+numpy only; errors name the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from polysense.core import frames
+from polysense.model.reconstruction.view_alignment import silhouette_cost
+
+
+def _frames_of(path: Path, data: object) -> list[tuple[str, np.ndarray]]:
+    """(file path as written, world_from_cam OpenCV [4,4]) per view of either format."""
+    if isinstance(data, dict) and isinstance(data.get("views"), list):  # polysense cameras.json
+        out = []
+        for k, v in enumerate(data["views"]):
+            try:
+                out.append((str(v.get("files", {}).get("rgb", "")), np.asarray(v["world_from_cam"], np.float64)))
+            except (KeyError, TypeError, AttributeError) as exc:
+                raise ValueError(f"{path}: view {k} has no world_from_cam ({exc})") from exc
+        return out
+    if isinstance(data, dict) and isinstance(data.get("frames"), list):  # nerfstudio transforms.json
+        out = []
+        for k, f in enumerate(data["frames"]):
+            try:
+                gl = np.asarray(f["transform_matrix"], np.float64)
+                out.append((str(f.get("file_path", "")), frames.world_from_cam_gl_to_cv(gl)))
+            except (KeyError, TypeError, AttributeError) as exc:
+                raise ValueError(f"{path}: frame {k} has no transform_matrix ({exc})") from exc
+        return out
+    raise ValueError(f"{path}: neither a polysense cameras.json ('views') nor a nerfstudio transforms.json ('frames')")
+
+
+def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
+    """``world_from_cam`` [V,4,4] (OpenCV) of each image in ``image_paths``, read from ``poses_path``."""
+    path = Path(poses_path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"{path}: poses file not found") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a JSON poses file ({exc})") from exc
+    views = _frames_of(path, data)
+    for name, T in views:
+        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
+            raise ValueError(f"{path}: the pose of {name or 'a view'} is not a finite 4x4 rigid transform")
+        R = T[:3, :3]
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+            raise ValueError(f"{path}: the pose of {name or 'a view'} has no rotation part (scaled or mirrored)")
+    by_path = {str((path.parent / name).resolve()): k for k, (name, _) in enumerate(views) if name}
+    by_name: dict[str, list[int]] = {}
+    for k, (name, _) in enumerate(views):
+        if name:
+            by_name.setdefault(Path(name).name, []).append(k)
+    out = []
+    for img in image_paths:
+        img = Path(img)
+        k = by_path.get(str(img.resolve()))
+        if k is None:
+            hits = by_name.get(img.name, [])
+            if len(hits) != 1:
+                why = "no view" if not hits else f"{len(hits)} views"
+                raise ValueError(f"{path}: {why} for image {img} (matched by path, then by file name)")
+            k = hits[0]
+        out.append(views[k][1])
+    return np.stack(out)
+
+
+def relative_poses(world_from_cam: np.ndarray) -> np.ndarray:
+    """``cam0_from_cam`` [V,4,4]: every camera in view 0's OpenCV frame (view 0 becomes the identity)."""
+    cam0_from_world = frames.invert_rigid(world_from_cam[0])
+    return np.einsum("ij,vjk->vik", cam0_from_world, world_from_cam)
+
+
+def scale_translations(cam0_from_cam: np.ndarray, scale: float) -> np.ndarray:
+    """The same poses with every translation multiplied by ``scale`` (a change of length unit)."""
+    out = np.array(cam0_from_cam, np.float64, copy=True)
+    out[:, :3, 3] *= scale
+    return out
+
+
+def silhouette_disagreement(cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray,
+                            K_px: np.ndarray, masks: np.ndarray) -> float:
+    """Mean over views i >= 1 of the registration's silhouette cost (view_alignment.silhouette_cost): the fraction
+    of view i's points [N_i,3] (own frame) outside view 0's silhouette, and of ``reference`` [M,3] (view 0's
+    frame: its points and the query Gaussians) outside view i's."""
+    costs = [silhouette_cost(cam0_from_cam[i], points_own[i], reference, K_px[i], K_px[0], masks[i], masks[0])
+             for i in range(1, len(cam0_from_cam)) if len(points_own[i])]
+    return float(np.mean(costs)) if costs else 0.0
+
+
+def fit_translation_scale(cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray,
+                          K_px: np.ndarray, masks: np.ndarray, lo: float = 1e-3, hi: float = 1e3,
+                          steps: int = 121) -> tuple[float, float]:
+    """(scale, its silhouette disagreement): a log grid from ``lo`` to ``hi``, then a finer grid (2 % steps)
+    about the best. The lowest scale wins a tie. One view, or poses without translation: (1.0, 0.0)."""
+    if len(cam0_from_cam) < 2 or np.abs(cam0_from_cam[1:, :3, 3]).max() < 1e-12:
+        return 1.0, 0.0
+
+    def cost(s: float) -> float:
+        return silhouette_disagreement(scale_translations(cam0_from_cam, s), points_own, reference, K_px, masks)
+
+    grid = np.geomspace(lo, hi, steps)
+    costs = [cost(s) for s in grid]
+    best = float(grid[int(np.argmin(costs))])
+    fine = best * 1.02 ** np.arange(-10, 11)
+    fine_costs = [cost(s) for s in fine]
+    k = int(np.argmin(fine_costs))
+    return float(fine[k]), float(fine_costs[k])
