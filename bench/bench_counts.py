@@ -2,7 +2,7 @@
 
     python -m polysense.bench.bench_counts [--out docs/bench_counts.md] [--checkpoint PATH] [--resolution 128]
 
-Renders a cube and a detailed shape (the bumpy sphere of :mod:`polysense.bench.bench_merge`, Stanford
+Renders a cube and a detailed shape (the bumpy sphere of :mod:`polysense.bench.synthetic_scene`, Stanford
 bunny-like relief) with the generator (Cycles RGB, 8 orbit views), reconstructs each with the real model
 and reports the written (merged) and pixel-aligned counts for: one view, the same image twice, 2, 4 and 8
 views. What it shows: whether the count follows the object (cube < detailed at the same input) rather
@@ -21,7 +21,7 @@ from pathlib import Path
 
 def _write_meshes(folder: Path) -> dict[str, Path]:
     import trimesh
-    from polysense.bench.bench_merge import bumpy_sphere_mesh
+    from polysense.bench.synthetic_scene import bumpy_sphere_mesh
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = {"cube": folder / "cube.ply", "detailed": folder / "detailed.ply"}

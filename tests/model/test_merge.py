@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from polysense.bench import bench_merge as B
+from polysense.bench import synthetic_scene as B
 from polysense.core import frames
 from polysense.model.evaluation import metrics as M
 from polysense.model.gaussians import GaussianSet
