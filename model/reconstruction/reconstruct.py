@@ -55,6 +55,7 @@ from polysense.model.network import (
     with_poses,
 )
 from polysense.model.reconstruction import known_poses
+from polysense.model.reconstruction.hull_fusion import HullFusionConfig, fuse_into_hull
 from polysense.model.training.data import FIXED_BACKGROUND_RGB, resize_area
 
 ImageInput = str | os.PathLike | np.ndarray | tuple[np.ndarray, np.ndarray | None]
@@ -180,6 +181,10 @@ class Reconstructor:
         surface), with ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
         docs/fusion_sweep.sh)."""
         self.carve_estimated_poses = carve_estimated_poses
+        self.hull_fusion = HullFusionConfig()
+        """With given poses and two or more views, each view's point map is moved into the visual hull of the
+        other views' predicted masks (model/reconstruction/hull_fusion.py) instead of being carved by it; None
+        restores the silhouette carving (``carve_dilate_px``)."""
         self.azimuth_model = None
         """Two-view azimuth classifier (model/relative_azimuth.py): when loaded, registration searches look-at
         poses with its synchronized azimuths (``azimuth_top_bins`` best bins per view) and elevations instead
@@ -345,6 +350,11 @@ class Reconstructor:
             timings["align_views"] = time.perf_counter() - t0
             progress("align_views", 1.0)
 
+        fuse = cam0_from_cam is not None and len(self.views) > 1 and self.hull_fusion is not None
+        if fuse:
+            t0 = time.perf_counter()
+            out, hull_keep = self._fuse_into_hull(out)
+            timings["hull_fusion"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.inference_mode():
             pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
@@ -353,8 +363,11 @@ class Reconstructor:
         given = cam0_from_cam is not None
         trusted = self._trusted(len(self.views))
         usable = pixel_set if trusted.all() else self._trusted_only(pixel_set)  # unplaced views add nothing
-        carving = len(self.views) > 1 and self.carve_dilate_px is not None and (given or self.carve_estimated_poses)
-        carved = self._carve(usable, out) if carving else usable
+        if fuse:
+            carved = pixel_set.index(hull_keep)
+        else:
+            carving = len(self.views) > 1 and self.carve_dilate_px is not None and (given or self.carve_estimated_poses)
+            carved = self._carve(usable, out) if carving else usable
         timings["carve"] = time.perf_counter() - t0
         gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints, timings)
         return self._result(out, gaussians, pixel_set, merged, timings, order)
@@ -480,6 +493,27 @@ class Reconstructor:
         for rec in self.alignment_info:
             trusted[rec["view"]] = rec.get("trusted", True)
         return trusted
+
+    def _fuse_into_hull(self, out: ReconOutput) -> tuple[ReconOutput, torch.Tensor]:
+        """Known poses: each view's point map moved along its pixel rays into the visual hull of the other views'
+        predicted masks (model/reconstruction/hull_fusion.py; Gaussian scales follow the distance). Returns the
+        fused output and keep [V*H*W + Q] in ``pixel_gaussian_set`` order: foreground pixels whose ray misses
+        the hull, background pixels and query Gaussians outside it are dropped (views with an almost empty
+        predicted mask do not vote)."""
+        v, H, W = out.points_own.shape[1:4]
+        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
+        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)
+        slot = np.full(v, -1)
+        slot[views] = np.arange(len(views))
+        src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
+        means = np.concatenate([out.points_cam0[0].double().cpu().numpy().reshape(-1, 3),
+                                out.query_means[0].double().cpu().numpy()])
+        src = np.concatenate([src, np.full(out.query_means.shape[1], -1)])
+        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
+        _, keep, ratio = fuse_into_hull(means, src, T, model_intrinsics(out)[views], fg_all[views], self.hull_fusion)
+        r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
+        fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
+        return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
 
     def _carve(self, g: GaussianSet, out: ReconOutput) -> GaussianSet:
         """Drop untrusted views' Gaussians, then everything outside a trusted view's (grown) silhouette (views

@@ -1,0 +1,98 @@
+"""Known-pose hull fusion: exact on a sphere's silhouettes, and the fast interval search agrees with its twin."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from polysense.core import frames
+from polysense.model.reconstruction import hull_fusion as hf
+
+R_SPHERE = 0.4
+
+
+def _sphere_views(n_views: int, size: int = 64, radius: float = 1.8):
+    """Cameras on an orbit looking at a sphere of radius R_SPHERE at the origin; exact masks; world frame."""
+    K = frames.K_from_fov(math.radians(49.1), size, size)
+    world_from_cam, masks = [], []
+    for k in range(n_views):
+        eye = frames.orbit_eye_world(radius, math.radians(10 + 20 * (k % 2)), 2 * math.pi * k / n_views)
+        T = frames.look_at_world_from_cam_cv(eye, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        uv = np.stack(np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5), -1).reshape(-1, 2)
+        rays = np.c_[(uv - K[:2, 2]) / np.diag(K)[:2], np.ones(len(uv))] @ T[:3, :3].T
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        o = T[:3, 3]
+        b = rays @ o
+        disc = b * b - (o @ o - R_SPHERE**2)
+        masks.append((disc > 0).reshape(size, size))
+        world_from_cam.append(T)
+    return np.stack(world_from_cam), np.repeat(K[None], n_views, 0), np.stack(masks)
+
+
+def _foreground_rays(T, K, mask):
+    rows, cols = np.nonzero(mask)
+    d = np.c_[(cols + 0.5 - K[0, 2]) / K[0, 0], (rows + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(rows))] @ T[:3, :3].T
+    return T[:3, 3], d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_entry_mode_puts_wrong_depths_on_the_sphere():
+    T, K, fg = _sphere_views(6)
+    o, d = _foreground_rays(T[0], K[0], fg[0])
+    rng = np.random.default_rng(0)
+    t = np.linalg.norm(o) * rng.uniform(0.8, 1.2, len(d))  # depth off by up to 20 %
+    means = o + t[:, None] * d
+    moved, keep, ratio = hf.fuse_into_hull(means, np.zeros(len(d), int), T, K, fg, hf.HullFusionConfig(mode="entry"))
+    r = np.linalg.norm(moved[keep], axis=1)
+    voxel = 2 * R_SPHERE / fg.shape[1] * 4  # a few pixels' footprint at the sphere's distance
+    assert keep.mean() > 0.9
+    assert np.median(np.abs(r - R_SPHERE)) < 0.25 * voxel
+    assert np.quantile(r, 0.95) < R_SPHERE + voxel  # the poles are seen by no view: the hull bulges there
+    before = np.abs(np.linalg.norm(means, axis=1) - R_SPHERE)
+    assert np.median(np.abs(r - R_SPHERE)) < 0.2 * np.median(before)
+    assert np.all(ratio[keep] > 0)
+
+
+def test_clip_mode_keeps_points_already_inside_and_pulls_in_those_outside():
+    T, K, fg = _sphere_views(6)
+    o, d = _foreground_rays(T[0], K[0], fg[0])
+    b = d @ o
+    t_true = -b - np.sqrt(np.maximum(b * b - (o @ o - R_SPHERE**2), 0))  # exact front surface
+    means = np.concatenate([o + t_true[:, None] * d, o + (t_true - 0.3)[:, None] * d])  # exact, then 0.3 too near
+    src = np.zeros(len(means), int)
+    moved, keep, _ = hf.fuse_into_hull(means, src, T, K, fg, hf.HullFusionConfig(mode="clip"))
+    n = len(t_true)
+    inside = keep[:n] & (np.linalg.norm(means[:n], axis=1) < R_SPHERE - 0.02)
+    np.testing.assert_allclose(moved[:n][inside], means[:n][inside])  # inside the hull: untouched
+    pulled = np.linalg.norm(moved[n:][keep[n:]], axis=1)
+    assert np.median(np.abs(pulled - R_SPHERE)) < 0.02
+
+
+def test_queries_outside_the_hull_are_dropped_and_one_view_changes_nothing():
+    T, K, fg = _sphere_views(4)
+    means = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.9], [0.35, 0.0, 0.0]])
+    _, keep, _ = hf.fuse_into_hull(means, np.full(3, -1), T, K, fg)
+    assert keep.tolist() == [True, False, True]
+    moved, keep1, ratio = hf.fuse_into_hull(means, np.zeros(3, int), T[:1], K[:1], fg[:1])
+    assert keep1.all() and np.array_equal(moved, means) and np.all(ratio == 1)
+
+
+def test_interval_search_matches_its_slow_twin():
+    T, K, fg = _sphere_views(5, size=32)
+    o, d = _foreground_rays(T[1], K[1], fg[1])
+    d = d[::7]
+    origins = np.repeat(o[None], len(d), 0)
+    t0 = np.full(len(d), 0.6)
+    t1 = np.full(len(d), 3.0)
+    own = np.ones(len(d), int)
+    e_ref, x_ref, h_ref = hf.ray_hull_interval_reference(origins, d, t0, t1, T, K, fg, own)
+    tol = 2 * (3.0 - 0.6) / 4000
+    # a fine first pass finds the same first interval on every ray
+    e, x, h = hf.ray_hull_interval(origins, d, t0, t1, T, K, fg, own, hf.HullFusionConfig(samples=800, refine_steps=8))
+    assert np.array_equal(h, h_ref)
+    np.testing.assert_allclose(e[h], e_ref[h], atol=tol)
+    np.testing.assert_allclose(x[h], x_ref[h], atol=tol)
+    # the default coarse pass can step over a sliver the ray grazes; it agrees on nearly every ray
+    e, x, h = hf.ray_hull_interval(origins, d, t0, t1, T, K, fg, own)
+    assert (h == h_ref).mean() >= 0.9
+    both = h & h_ref
+    assert (np.abs(e[both] - e_ref[both]) < 0.01).mean() >= 0.85
