@@ -57,7 +57,9 @@ def build_wheel(work_dir: Path) -> Path:
         raise RuntimeError(f"build_extension: pip wheel failed:\n{proc.stdout}\n{proc.stderr}")
     wheels = sorted(out.glob("polysense-*-py3-none-any.whl"))
     if len(wheels) != 1:
-        raise RuntimeError(f"build_extension: expected one pure-Python polysense wheel, got {[w.name for w in out.iterdir()]}")
+        raise RuntimeError(
+            f"build_extension: expected one pure-Python polysense wheel, got {[w.name for w in out.iterdir()]}"
+        )
     return wheels[0]
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+
 from polysense.core import gaussian_ply as gp
 
 LAYOUT_PROP = "polysense_ply_layout"

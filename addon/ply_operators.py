@@ -6,6 +6,7 @@ import os
 
 import bpy
 from bpy_extras.io_utils import ExportHelper, ImportHelper
+
 from polysense.core import frames, gaussian_ply
 
 from . import gaussian_display, gaussian_object
@@ -135,5 +136,3 @@ def unregister() -> None:
     bpy.types.TOPBAR_MT_file_import.remove(_menu_import)
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)
-
-

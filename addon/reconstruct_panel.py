@@ -35,15 +35,24 @@ class PolysenseSettings(bpy.types.PropertyGroup):
     )
     images: bpy.props.CollectionProperty(type=PolysenseImageItem)
     active_index: bpy.props.IntProperty()
-    checkpoint: bpy.props.StringProperty(name="Checkpoint", subtype="FILE_PATH", description="Model weights (empty: preferences / model default)")
-    output_dir: bpy.props.StringProperty(name="Output Folder", subtype="DIR_PATH", description="Where results are written (empty: a temporary folder)")
+    checkpoint: bpy.props.StringProperty(
+        name="Checkpoint", subtype="FILE_PATH", description="Model weights (empty: preferences / model default)"
+    )
+    output_dir: bpy.props.StringProperty(
+        name="Output Folder", subtype="DIR_PATH", description="Where results are written (empty: a temporary folder)"
+    )
     out_gaussians: bpy.props.BoolProperty(name="Gaussians", default=True)
     out_mesh: bpy.props.BoolProperty(name="Mesh", default=True)
     out_cameras: bpy.props.BoolProperty(name="Cameras", default=True)
-    max_gaussians: bpy.props.IntProperty(name="Gaussian Budget", default=0, min=0, description="Maximum number of Gaussians (0: model default)")
-    merge: bpy.props.BoolProperty(name="Merge Views", default=True, description="Fuse Gaussians seen from several views")
+    max_gaussians: bpy.props.IntProperty(
+        name="Gaussian Budget", default=0, min=0, description="Maximum number of Gaussians (0: model default)"
+    )
+    merge: bpy.props.BoolProperty(
+        name="Merge Views", default=True, description="Fuse Gaussians seen from several views"
+    )
     poses_file: bpy.props.StringProperty(
-        name="Known Poses", subtype="FILE_PATH",
+        name="Known Poses",
+        subtype="FILE_PATH",
         description="Optional cameras.json / transforms.json with the images' poses (replaces the model's registration)",
     )
 
@@ -97,7 +106,11 @@ def _prepare(context):
     """(image paths, out dir, options, python, force_external) from the panel settings and preferences."""
     settings = context.scene.polysense
     prefs = get_preferences(context)
-    out_dir = Path(bpy.path.abspath(settings.output_dir)) if settings.output_dir else Path(tempfile.mkdtemp(prefix="polysense_"))
+    out_dir = (
+        Path(bpy.path.abspath(settings.output_dir))
+        if settings.output_dir
+        else Path(tempfile.mkdtemp(prefix="polysense_"))
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     checkpoint = settings.checkpoint or (prefs.default_checkpoint if prefs else "")
     options = runner.ReconstructOptions(
@@ -218,7 +231,9 @@ class POLYSENSE_OT_reconstruct(bpy.types.Operator):
                 except (ValueError, OSError) as exc:
                     self._finish(context, "ERROR", f"Reconstruct failed while importing: {exc}")
                     return {"CANCELLED"}
-                self._finish(context, "WARNING" if note else "INFO", f"Reconstruction imported into {coll.name!r}{note}")
+                self._finish(
+                    context, "WARNING" if note else "INFO", f"Reconstruction imported into {coll.name!r}{note}"
+                )
                 return {"FINISHED"}
         for area in context.screen.areas if context.screen else ():
             if area.type == "VIEW_3D":
@@ -254,7 +269,9 @@ class POLYSENSE_OT_add_image_files(bpy.types.Operator):
 
 
 def _blend_image_items(self, context):
-    return [(img.name, img.name, "") for img in bpy.data.images if img.type in {"IMAGE", "UV_TEST"}] or [("", "(none)", "")]
+    return [(img.name, img.name, "") for img in bpy.data.images if img.type in {"IMAGE", "UV_TEST"}] or [
+        ("", "(none)", "")
+    ]
 
 
 class POLYSENSE_OT_add_blend_image(bpy.types.Operator):

@@ -110,9 +110,19 @@ def run_in_process(
         raise ReconstructError(f"the model failed: {type(exc).__name__}: {exc}") from exc
 
 
-def external_command(python: str, image_paths: Sequence[str], out_dir: str | os.PathLike, options: ReconstructOptions) -> list[str]:
+def external_command(
+    python: str, image_paths: Sequence[str], out_dir: str | os.PathLike, options: ReconstructOptions
+) -> list[str]:
     """The subprocess command line for the external Python."""
-    cmd = [python, "-m", "polysense.model.reconstruction.reconstruct", *image_paths, "-o", os.fspath(out_dir), "--progress-jsonl"]
+    cmd = [
+        python,
+        "-m",
+        "polysense.model.reconstruction.reconstruct",
+        *image_paths,
+        "-o",
+        os.fspath(out_dir),
+        "--progress-jsonl",
+    ]
     if options.checkpoint:
         cmd += ["--checkpoint", options.checkpoint]
     if options.max_gaussians:

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import frames, gaussian_ply
 
 _DATA_KINDS = ("objects", "meshes", "cameras", "collections", "materials", "node_groups", "images")

@@ -39,6 +39,7 @@ def _peak_mb() -> float:
 
 def _worker(kind: str, ply: str, out: str) -> dict:
     import bpy
+
     from polysense.addon import ply_operators
 
     base = _rss_mb()
@@ -63,7 +64,9 @@ def _worker(kind: str, ply: str, out: str) -> dict:
 
 def _run_worker(kind: str, ply: Path, out: Path) -> dict:
     env = {**os.environ, "BLENDER_USER_RESOURCES": tempfile.mkdtemp(prefix="bench_blender_")}
-    proc = subprocess.run([sys.executable, __file__, _WORKER, kind, str(ply), str(out)], capture_output=True, text=True, env=env)
+    proc = subprocess.run(
+        [sys.executable, __file__, _WORKER, kind, str(ply), str(out)], capture_output=True, text=True, env=env
+    )
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"bench_addon worker {kind} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
@@ -100,6 +103,7 @@ def _bench_reconstruct(views: list[int], work: Path) -> tuple[list[str], str]:
     rows, note = [], ""
     try:
         import torch
+
         from polysense.model import checkpoint as ckpt
         from polysense.model.network import ModelConfig, ReconNet
     except ImportError as exc:
@@ -161,7 +165,10 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.sizes:
             ply = work / f"g{n}.ply"
             _write_ply(ply, n, rng)
-            r = {k: _run_worker(k, ply, work / f"{k}.ply") for k in ("native_import", "addon_import", "native_export", "addon_export")}
+            r = {
+                k: _run_worker(k, ply, work / f"{k}.ply")
+                for k in ("native_import", "addon_import", "native_export", "addon_export")
+            }
             lines.append(
                 f"| {n:,} | {r['native_import']['seconds']:.2f} | {r['addon_import']['seconds']:.2f} | "
                 f"{r['native_import']['peak_mb']:.0f} | {r['addon_import']['peak_mb']:.0f} | "

@@ -31,16 +31,37 @@ from polysense.generator.sensor_api import SensorContext
 def _sensor_throughput(cfg: GenerateConfig, uids: list[str], tmp: Path) -> list[dict]:
     """Time each sensor alone on the same objects (inside this process; bpy imported once beforehand)."""
     import bpy  # noqa: F401  (import cost is measured separately)
+
     from polysense.generator import cycles_render, geometry_render, lidar, mitsuba_render, surface_points
 
     rows = []
     jobs = [
-        (f"rgb (Cycles, {cfg.samples} spp)", "view", lambda c: cycles_render.render(c, cfg.resolved_cycles(), frozenset({"rgb"}))),
-        ("depth+normal+mask (Cycles data pass)", "view", lambda c: cycles_render.render(c, cfg.resolved_cycles(), frozenset({"depth", "normal", "mask"}))),
-        ("depth+normal+mask (pyrender EGL)", "view", lambda c: geometry_render.render(c, cfg.geometry, frozenset({"depth", "normal", "mask"}))),
-        (f"polarization (Mitsuba, {cfg.polarization.samples} spp)", "view", lambda c: mitsuba_render.render(c, cfg.polarization)),
+        (
+            f"rgb (Cycles, {cfg.samples} spp)",
+            "view",
+            lambda c: cycles_render.render(c, cfg.resolved_cycles(), frozenset({"rgb"})),
+        ),
+        (
+            "depth+normal+mask (Cycles data pass)",
+            "view",
+            lambda c: cycles_render.render(c, cfg.resolved_cycles(), frozenset({"depth", "normal", "mask"})),
+        ),
+        (
+            "depth+normal+mask (pyrender EGL)",
+            "view",
+            lambda c: geometry_render.render(c, cfg.geometry, frozenset({"depth", "normal", "mask"})),
+        ),
+        (
+            f"polarization (Mitsuba, {cfg.polarization.samples} spp)",
+            "view",
+            lambda c: mitsuba_render.render(c, cfg.polarization),
+        ),
         (f"lidar ({cfg.lidar.preset}, {cfg.lidar.scans} scans)", "object", lambda c: lidar.render(c, cfg.lidar)),
-        (f"points ({cfg.points.surface_count} surface + {cfg.points.near_surface_count} near)", "object", lambda c: surface_points.render(c, cfg.points)),
+        (
+            f"points ({cfg.points.surface_count} surface + {cfg.points.near_surface_count} near)",
+            "object",
+            lambda c: surface_points.render(c, cfg.points),
+        ),
     ]
     ctxs = []
     for uid in uids:
@@ -63,7 +84,9 @@ def _sensor_throughput(cfg: GenerateConfig, uids: list[str], tmp: Path) -> list[
             total += time.perf_counter() - t
             count += len(cams) if unit == "view" else 1
         rate = count / total
-        rows.append({"sensor": name, "unit": unit, "per_s": rate, "per_s_per_core": rate / os.cpu_count(), "seconds": total})
+        rows.append(
+            {"sensor": name, "unit": unit, "per_s": rate, "per_s_per_core": rate / os.cpu_count(), "seconds": total}
+        )
     return rows
 
 
@@ -114,11 +137,17 @@ def main(argv: list[str] | None = None) -> int:
     startup_share = (bpy_s / args.objects + persistent["scene_setup_s"]) / persistent["per_object_s"]
     result = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-        "resolution": args.resolution, "views": args.views, "objects": args.objects,
-        "sensors": sensors, "bpy_import_s": bpy_s,
-        "default_preset": {"persistent_workers": persistent, "process_per_object": per_object,
-                           "speedup": per_object["per_object_s"] / persistent["per_object_s"],
-                           "startup_and_setup_share": startup_share},
+        "resolution": args.resolution,
+        "views": args.views,
+        "objects": args.objects,
+        "sensors": sensors,
+        "bpy_import_s": bpy_s,
+        "default_preset": {
+            "persistent_workers": persistent,
+            "process_per_object": per_object,
+            "speedup": per_object["per_object_s"] / persistent["per_object_s"],
+            "startup_and_setup_share": startup_share,
+        },
     }
     lines = [
         "# Generator benchmark",

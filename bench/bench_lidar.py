@@ -17,6 +17,7 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+
 from polysense.generator import lidar
 from polysense.generator.asset import Material, ObjectAsset, Part
 from polysense.generator.lidar_presets import HDL64E, LidarScaling, resolve_elevations_deg

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from polysense.bench import synthetic_scene as scene
 
 # --- benchmark -----------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.core.cameras import Camera
 from polysense.generator import mitsuba_render as mr
@@ -49,10 +50,21 @@ def bench_asset() -> ObjectAsset:
     tor = trimesh.creation.torus(major_radius=0.38, minor_radius=0.1, major_sections=96, minor_sections=32)
     tilt = trimesh.transformations.rotation_matrix(math.radians(60), [1, 0, 0])
     tor.apply_transform(tilt)
-    return ObjectAsset("bench_sphere_torus", "bench_polarization", (
-        Part(np.asarray(sph.vertices), np.asarray(sph.faces), Material("glossy_plastic", (0.7, 0.15, 0.1), 0.15), name="sphere"),
-        Part(np.asarray(tor.vertices), np.asarray(tor.faces), Material("metal", (0.95, 0.8, 0.5), 0.3), name="torus"),
-    ))
+    return ObjectAsset(
+        "bench_sphere_torus",
+        "bench_polarization",
+        (
+            Part(
+                np.asarray(sph.vertices),
+                np.asarray(sph.faces),
+                Material("glossy_plastic", (0.7, 0.15, 0.1), 0.15),
+                name="sphere",
+            ),
+            Part(
+                np.asarray(tor.vertices), np.asarray(tor.faces), Material("metal", (0.95, 0.8, 0.5), 0.3), name="torus"
+            ),
+        ),
+    )
 
 
 def bench_camera(size_px: int) -> Camera:
@@ -61,13 +73,19 @@ def bench_camera(size_px: int) -> Camera:
 
 
 def bench_lights() -> LightRig:
-    return LightRig((Light("area", (2.0, -2.0, 3.0), (1, 1, 1), 300.0, 1.0),
-                     Light("area", (-3.0, -1.0, 0.5), (1, 1, 1), 90.0, 1.5),
-                     Light("point", (-1.5, 2.5, 2.0), (1, 1, 1), 60.0)), (0.2, 0.2, 0.2))
+    return LightRig(
+        (
+            Light("area", (2.0, -2.0, 3.0), (1, 1, 1), 300.0, 1.0),
+            Light("area", (-3.0, -1.0, 0.5), (1, 1, 1), 90.0, 1.5),
+            Light("point", (-1.5, 2.5, 2.0), (1, 1, 1), 60.0),
+        ),
+        (0.2, 0.2, 0.2),
+    )
 
 
-def _dolp_image(variant: str, samples: int, seed: int, asset, cam, lights, repeat: bool = True
-                ) -> tuple[np.ndarray, float, float]:
+def _dolp_image(
+    variant: str, samples: int, seed: int, asset, cam, lights, repeat: bool = True
+) -> tuple[np.ndarray, float, float]:
     """(DoLP [H,W], seconds of the first render, seconds of a second render with another seed, or of the
     first when not ``repeat``)."""
     mr.select_variant(variant)
@@ -91,16 +109,36 @@ def run_benchmark(cfg: BenchConfig) -> list[dict]:
     asset, cam, lights = bench_asset(), bench_camera(size), bench_lights()
     fg = mr.render_mask(asset, (cam,), mr.PolarizationConfig(variant=cfg.variants[0]))[0]
     ref, ref_first, ref_t = _dolp_image(cfg.variants[0], ref_spp, cfg.seed + 1000, asset, cam, lights, repeat=False)
-    rows = [{"variant": cfg.variants[0], "samples": ref_spp, "seconds_first": ref_first, "seconds_per_view": ref_t,
-             "dolp_rmse": 0.0, "dolp_mae": 0.0, "reference": True}]
+    rows = [
+        {
+            "variant": cfg.variants[0],
+            "samples": ref_spp,
+            "seconds_first": ref_first,
+            "seconds_per_view": ref_t,
+            "dolp_rmse": 0.0,
+            "dolp_mae": 0.0,
+            "reference": True,
+        }
+    ]
     for variant in cfg.variants:
         for spp in cfg.samples:
             d, first, t = _dolp_image(variant, spp, cfg.seed, asset, cam, lights)
             rmse = float(np.sqrt(np.mean((d[fg] - ref[fg]) ** 2)))
             mae = float(np.mean(np.abs(d[fg] - ref[fg])))
-            rows.append({"variant": variant, "samples": spp, "seconds_first": first, "seconds_per_view": t,
-                         "dolp_rmse": rmse, "dolp_mae": mae, "reference": False})
-            print(f"{variant:28s} {spp:5d} spp  {t:7.2f} s/view (first {first:6.2f} s)  DoLP RMSE {rmse:.4f} MAE {mae:.4f}")
+            rows.append(
+                {
+                    "variant": variant,
+                    "samples": spp,
+                    "seconds_first": first,
+                    "seconds_per_view": t,
+                    "dolp_rmse": rmse,
+                    "dolp_mae": mae,
+                    "reference": False,
+                }
+            )
+            print(
+                f"{variant:28s} {spp:5d} spp  {t:7.2f} s/view (first {first:6.2f} s)  DoLP RMSE {rmse:.4f} MAE {mae:.4f}"
+            )
     for r in rows:
         r["size_px"] = size
         r["triangles"] = int(sum(len(p.faces) for p in asset.parts))
@@ -161,11 +199,18 @@ def write_report(rows: list[dict], out_dir: Path) -> tuple[Path, Path]:
     ]
     for r in rows:
         tag = " (reference)" if r["reference"] else ""
-        lines.append(f"| {r['variant']}{tag} | {r['samples']} | {r['seconds_per_view']:.2f} | {r['seconds_first']:.2f} "
-                     f"| {r['dolp_rmse']:.4f} | {r['dolp_mae']:.4f} |")
-    lines += ["", "![time and DoLP error against samples](bench_polarization.png)", "",
-              "Conventions of the written files: see `polysense.generator.mitsuba_render` (module docstring) and "
-              "`meta.json` -> `sensors.polarization.conventions`.", ""]
+        lines.append(
+            f"| {r['variant']}{tag} | {r['samples']} | {r['seconds_per_view']:.2f} | {r['seconds_first']:.2f} "
+            f"| {r['dolp_rmse']:.4f} | {r['dolp_mae']:.4f} |"
+        )
+    lines += [
+        "",
+        "![time and DoLP error against samples](bench_polarization.png)",
+        "",
+        "Conventions of the written files: see `polysense.generator.mitsuba_render` (module docstring) and "
+        "`meta.json` -> `sensors.polarization.conventions`.",
+        "",
+    ]
     md = out_dir / "bench_polarization.md"
     md.write_text("\n".join(lines))
     return md, png

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import torch
+
 from polysense.core import frames
 from polysense.model.gaussians import GaussianSet
 

@@ -15,6 +15,7 @@ from pathlib import Path
 def build_studio_blend(out_path: Path) -> Path:
     """Reset bpy, build the studio, save it to ``out_path`` (compressed); returns the path."""
     import bpy
+
     from polysense.generator import studio_template
 
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 import tyro
+
 from polysense.generator.config import GenerateConfig
 
 

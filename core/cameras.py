@@ -10,6 +10,7 @@ import math
 from typing import Literal
 
 import numpy as np
+
 from polysense.core import frames
 
 
@@ -112,6 +113,4 @@ def sample_cameras(cfg: CameraConfig, rng: np.random.Generator) -> list[Camera]:
         eyes = [radius * d for d in dirs]
     else:
         raise ValueError(f"unknown camera sampler {cfg.sampler!r}")
-    return [
-        Camera(K.copy(), frames.look_at_world_from_cam_cv(eye, np.zeros(3)), cfg.width, cfg.height) for eye in eyes
-    ]
+    return [Camera(K.copy(), frames.look_at_world_from_cam_cv(eye, np.zeros(3)), cfg.width, cfg.height) for eye in eyes]

@@ -22,6 +22,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.core.cameras import Camera
 

@@ -39,9 +39,7 @@ MITSUBA_FROM_CV = CV_FROM_MITSUBA
 # --- file-format world frames -----------------------------------------------------------------
 
 #: world (Z up) <- glTF (Y up): (x, y, z)_gltf -> (x, -z, y)_world, as Blender's glTF importer does.
-WORLD_FROM_GLTF = np.array(
-    [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-)
+WORLD_FROM_GLTF = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 GLTF_FROM_WORLD = WORLD_FROM_GLTF.T.copy()
 
 #: Up axis assumed for each file extension (glTF and OBJ are Y up, the others Z up).
@@ -223,9 +221,7 @@ def depth_z_to_points_cam_cv(depth_z: np.ndarray, K_px: np.ndarray) -> np.ndarra
     return pixel_rays_cam_cv(K_px, w, h) * depth_z[..., None]
 
 
-def depth_z_to_points_world(
-    depth_z: np.ndarray, K_px: np.ndarray, world_from_cam_cv: np.ndarray
-) -> np.ndarray:
+def depth_z_to_points_world(depth_z: np.ndarray, K_px: np.ndarray, world_from_cam_cv: np.ndarray) -> np.ndarray:
     """Back-project a z-depth map [H,W] to world points [H,W,3]."""
     pts = depth_z_to_points_cam_cv(depth_z, K_px)
     with np.errstate(invalid="ignore"):  # background (+inf depth) becomes non-finite points, by design

@@ -193,7 +193,11 @@ class GaussianPlyData:
         for name, (arr, shape) in shapes.items():
             if arr.shape != shape:
                 raise ValueError(f"GaussianPlyData.{name} has shape {arr.shape}, expected {shape}")
-        if self.f_rest.ndim != 3 or self.f_rest.shape[:2] != (n, 3) or 3 * self.f_rest.shape[2] not in SH_DEGREE_FOR_F_REST_COUNT:
+        if (
+            self.f_rest.ndim != 3
+            or self.f_rest.shape[:2] != (n, 3)
+            or 3 * self.f_rest.shape[2] not in SH_DEGREE_FOR_F_REST_COUNT
+        ):
             raise ValueError(f"GaussianPlyData.f_rest has shape {self.f_rest.shape}, expected ({n}, 3, 0|3|8|15)")
         for name, arr in self.extra.items():
             if arr.shape != (n,):
@@ -414,7 +418,9 @@ def write_gaussian_ply_data(path: str | os.PathLike, data: GaussianPlyData) -> P
     lines.append(f"element vertex {len(data)}")
     lines += [f"property {NUMPY_TO_PLY[np.dtype(code).str[1:]]} {nm}" for nm, code in layout]
     lines.append("end_header")
-    _atomic_write(path, ("\n".join(lines) + "\n").encode("ascii"), dtype, len(data), [(nm, cols[nm]) for nm, _ in layout])
+    _atomic_write(
+        path, ("\n".join(lines) + "\n").encode("ascii"), dtype, len(data), [(nm, cols[nm]) for nm, _ in layout]
+    )
     return path
 
 

@@ -124,7 +124,9 @@ def load_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     return rgb.astype(np.float32), alpha
 
 
-def composite_on_background(rgb: np.ndarray, alpha: np.ndarray | None, background_rgb: tuple[float, float, float]) -> np.ndarray:
+def composite_on_background(
+    rgb: np.ndarray, alpha: np.ndarray | None, background_rgb: tuple[float, float, float]
+) -> np.ndarray:
     """Straight-alpha composite [H,W,3] over a constant colour (in the image's own encoding)."""
     if alpha is None:
         return rgb

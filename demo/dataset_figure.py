@@ -1,6 +1,6 @@
 """Figure of one object's sensors (RGB, depth, normals, mask, DoLP, AoLP, LiDAR) for the README.
 
-    python -m polysense.demo.dataset_figure <dataset root> [--out docs/dataset_example.png] [--objects 3]
+python -m polysense.demo.dataset_figure <dataset root> [--out docs/dataset_example.png] [--objects 3]
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import dataset_format as fmt
 from polysense.core import exr_io
 

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import dataset_format
 
 
@@ -32,7 +33,9 @@ def pick_held_out(root: Path) -> Path:
     return objs[0]
 
 
-def comparison_figure(images: list[Path], panels: list[tuple[str, np.ndarray, np.ndarray | None]], out_png: Path) -> None:
+def comparison_figure(
+    images: list[Path], panels: list[tuple[str, np.ndarray, np.ndarray | None]], out_png: Path
+) -> None:
     """Inputs, then point panels in a camera frame: front (x, -y) and side (z, -y) projections.
 
     ``panels``: (title, points [N,3] in an input view's OpenCV frame, colours [N,3] or None)."""
@@ -86,6 +89,7 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
     # Figure: each prediction next to the ground truth in its output frame (the reference view's camera), no
     # alignment needed.
     import trimesh
+
     from polysense.core import frames
 
     mesh = trimesh.load(obj / meta["ground_truth_mesh"], process=False)
@@ -105,18 +109,27 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
         side.append((f"{n} view(s), side", pts, col))
     if figure is not None:
         comparison_figure(images, panels + side, figure)
-    summary = {"object": obj.name, "family": meta.get("family"), "categories": meta.get("categories"),
-               "outputs": written, "fscore_by_views": {n: s for n, s in scores.items()}}
+    summary = {
+        "object": obj.name,
+        "family": meta.get("family"),
+        "categories": meta.get("categories"),
+        "outputs": written,
+        "fscore_by_views": {n: s for n, s in scores.items()},
+    }
     dataset_format.write_json_atomic(out / "demo_summary.json", summary)
     report = json.loads(Path(written["report"]).read_text())
     print(f"\nreconstructed held-out object {obj.name} (family {meta.get('family')}, never trained on) from 4 views:")
     for k in ("gaussians", "mesh_glb", "mesh_ply", "cameras", "report"):
         if k in written:
             print(f"  {k:<10} {written[k]}")
-    print(f"  {report['counts']['written_gaussians']} Gaussians (merged from {report['counts']['pixel_gaussians']} pixel-aligned), "
-          f"{report['timings_s']['total']:.2f} s")
+    print(
+        f"  {report['counts']['written_gaussians']} Gaussians (merged from {report['counts']['pixel_gaussians']} pixel-aligned), "
+        f"{report['timings_s']['total']:.2f} s"
+    )
     for n, s in scores.items():
-        print(f"  {n} view(s): Chamfer {s['chamfer']:.4f}  F@0.05 {s['fscore@0.05']:.3f}  F@0.02 {s['fscore@0.02']:.3f}")
+        print(
+            f"  {n} view(s): Chamfer {s['chamfer']:.4f}  F@0.05 {s['fscore@0.05']:.3f}  F@0.02 {s['fscore@0.02']:.3f}"
+        )
     if figure is not None:
         print(f"  figure: {figure}")
     return summary

@@ -37,6 +37,7 @@ def _fallback_camera(scene, gaussians):
     """A camera looking at the Gaussians' bounding box from the reconstruction's -Z_cv side (view 0)."""
     import bpy
     from mathutils import Matrix
+
     from polysense.core import frames
 
     n = len(gaussians.data.vertices)
@@ -53,9 +54,12 @@ def _fallback_camera(scene, gaussians):
     return cam
 
 
-def render_figure(recon_dir: str | os.PathLike, out_png: str | os.PathLike = DEFAULT_OUT, size: int = 256, samples: int = 16) -> Path:
+def render_figure(
+    recon_dir: str | os.PathLike, out_png: str | os.PathLike = DEFAULT_OUT, size: int = 256, samples: int = 16
+) -> Path:
     """Render ``recon_dir`` (gaussians.ply, optional mesh.ply / cameras.json) to ``out_png``."""
     import bpy
+
     from polysense.addon import gaussian_display, reconstruction_import
 
     recon_dir = Path(recon_dir)
@@ -64,7 +68,9 @@ def render_figure(recon_dir: str | os.PathLike, out_png: str | os.PathLike = DEF
     outputs = reconstruction_import.available_outputs(recon_dir, ("gaussians", "mesh", "cameras"))
     if "gaussians" not in outputs:
         raise ValueError(f"{recon_dir}: no gaussians.ply to render")
-    coll = reconstruction_import.import_reconstruction(bpy.context, recon_dir, outputs=outputs, display_mode="ELLIPSOIDS")
+    coll = reconstruction_import.import_reconstruction(
+        bpy.context, recon_dir, outputs=outputs, display_mode="ELLIPSOIDS"
+    )
     objs = list(coll.objects)
     gaussians = next(o for o in objs if o.name.startswith("Gaussians"))
     mesh = next((o for o in objs if o.name.startswith("Mesh")), None)

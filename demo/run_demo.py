@@ -16,7 +16,12 @@ def default_demo_config(out: Path) -> GenerateConfig:
 
     Seed 1: disjoint from the training set's seed 0, and the ``vase`` family is never trained on."""
     return GenerateConfig(
-        out=str(out / "dataset"), count=9, views=8, resolution=128, samples=32, seed=1,
+        out=str(out / "dataset"),
+        count=9,
+        views=8,
+        resolution=128,
+        samples=32,
+        seed=1,
         sensors=("rgb", "depth", "normal", "mask", "polarization", "lidar", "points"),
         run=RunConfig(workers=1, recycle_every=20, timeout_s=900),
     )
@@ -29,7 +34,9 @@ def _describe(root: Path) -> str:
     if objs:
         cams, files = fmt.read_cameras(objs[0])
         meta = json.loads((objs[0] / "meta.json").read_text())
-        lines.append(f"  e.g. {objs[0].name}: family {meta['family']}, materials {meta['categories']}, {len(cams)} views")
+        lines.append(
+            f"  e.g. {objs[0].name}: family {meta['family']}, materials {meta['categories']}, {len(cams)} views"
+        )
         lines.append(f"    per view: {', '.join(sorted(files[0]))}")
         lines.append(f"    per object: {', '.join(sorted(meta['files']))}")
     return "\n".join(lines)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.core.cameras import Camera
 from polysense.generator import studio_template
@@ -30,7 +31,6 @@ from polysense.generator.lights import Light, LightRig
 
 TEMPLATE_ENV = "POLYSENSE_BLEND_TEMPLATES"
 TEMPLATE_FILE = "studio.blend"
-
 
 
 @contextlib.contextmanager
@@ -46,6 +46,7 @@ def quiet_stdout():
         os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
+
 
 def find_studio_template() -> Path | None:
     """``$POLYSENSE_BLEND_TEMPLATES/studio.blend``, else ``<repo>/blend_templates/studio.blend``, else None."""

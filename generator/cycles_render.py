@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import exr_io
 from polysense.generator import studio_template
 from polysense.generator.sensor_api import SensorContext, SensorOutput
@@ -126,6 +127,7 @@ def render(ctx: SensorContext, cfg: CyclesConfig, sensors: frozenset[str]) -> Se
 
     import bpy
     from PIL import Image
+
     from polysense.generator import bpy_scene
 
     seed = int(cfg.seed) if cfg.seed is not None else int(ctx.rng("cycles").integers(0, 2**31 - 1))

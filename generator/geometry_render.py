@@ -30,6 +30,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import exr_io, frames
 from polysense.core.cameras import Camera
 from polysense.generator.sensor_api import SensorContext, SensorOutput

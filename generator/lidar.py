@@ -32,6 +32,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+
 from polysense.generator.lidar_presets import (
     LidarPreset,
     LidarScaling,

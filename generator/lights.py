@@ -63,12 +63,25 @@ def _eye(distance: float, elev_deg: float, azim_deg: float) -> tuple[float, floa
 def sample_light_rig(cfg: LightConfig, rng: np.random.Generator) -> LightRig:
     """Key light high on one side, fill opposite and lower, rim behind; random ambient level."""
     key_az = rng.uniform(0, 360)
-    key = Light("area", _eye(rng.uniform(*cfg.distance), rng.uniform(30, 70), key_az), _tint(rng, cfg.color_jitter),
-                float(rng.uniform(*cfg.key_power_w)), size_m=float(rng.uniform(0.5, 1.5)))
-    fill = Light("area", _eye(rng.uniform(*cfg.distance), rng.uniform(0, 30), key_az + rng.uniform(120, 240)),
-                 _tint(rng, cfg.color_jitter), key.power_w * float(rng.uniform(*cfg.fill_ratio)),
-                 size_m=float(rng.uniform(1.0, 2.0)))
-    rim = Light("point", _eye(rng.uniform(*cfg.distance), rng.uniform(20, 60), key_az + 180 + rng.uniform(-30, 30)),
-                _tint(rng, cfg.color_jitter), float(rng.uniform(*cfg.rim_power_w)))
+    key = Light(
+        "area",
+        _eye(rng.uniform(*cfg.distance), rng.uniform(30, 70), key_az),
+        _tint(rng, cfg.color_jitter),
+        float(rng.uniform(*cfg.key_power_w)),
+        size_m=float(rng.uniform(0.5, 1.5)),
+    )
+    fill = Light(
+        "area",
+        _eye(rng.uniform(*cfg.distance), rng.uniform(0, 30), key_az + rng.uniform(120, 240)),
+        _tint(rng, cfg.color_jitter),
+        key.power_w * float(rng.uniform(*cfg.fill_ratio)),
+        size_m=float(rng.uniform(1.0, 2.0)),
+    )
+    rim = Light(
+        "point",
+        _eye(rng.uniform(*cfg.distance), rng.uniform(20, 60), key_az + 180 + rng.uniform(-30, 30)),
+        _tint(rng, cfg.color_jitter),
+        float(rng.uniform(*cfg.rim_power_w)),
+    )
     a = float(rng.uniform(*cfg.ambient))
     return LightRig((key, fill, rim), (a, a, a))

@@ -7,6 +7,7 @@ glossy_plastic, metal, glass. Textures are sRGB uint8 images made from seeded pa
 from __future__ import annotations
 
 import numpy as np
+
 from polysense.generator.asset import MATERIAL_CATEGORIES, Material
 
 #: Sampling weights of the categories for procedural objects.
@@ -59,8 +60,13 @@ def sample_material(rng: np.random.Generator, category: str | None = None) -> Ma
         raise ValueError(f"unknown material category {category!r}")
     color = tuple(float(c) for c in _random_color(rng))
     if category == "textured_diffuse":
-        return Material(category, (1.0, 1.0, 1.0), roughness=float(rng.uniform(0.6, 0.95)),
-                        texture_rgb=procedural_texture(rng), name="textured_diffuse")
+        return Material(
+            category,
+            (1.0, 1.0, 1.0),
+            roughness=float(rng.uniform(0.6, 0.95)),
+            texture_rgb=procedural_texture(rng),
+            name="textured_diffuse",
+        )
     if category == "textureless":
         return Material(category, color, roughness=float(rng.uniform(0.5, 0.95)), name="textureless")
     if category == "glossy_plastic":
@@ -68,5 +74,11 @@ def sample_material(rng: np.random.Generator, category: str | None = None) -> Ma
     if category == "metal":
         metal = _METAL_COLORS[int(rng.integers(len(_METAL_COLORS)))]
         return Material(category, metal, roughness=float(rng.uniform(0.05, 0.35)), metallic=1.0, name="metal")
-    return Material("glass", (0.95, 0.97, 1.0), roughness=float(rng.uniform(0.0, 0.05)),
-                    ior=float(rng.uniform(1.45, 1.52)), transmission=1.0, name="glass")
+    return Material(
+        "glass",
+        (0.95, 0.97, 1.0),
+        roughness=float(rng.uniform(0.0, 0.05)),
+        ior=float(rng.uniform(1.45, 1.52)),
+        transmission=1.0,
+        name="glass",
+    )

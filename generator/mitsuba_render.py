@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.core.cameras import Camera
 from polysense.core.exr_io import write_exr
@@ -49,8 +50,12 @@ from polysense.generator.sensor_api import SensorContext, SensorOutput
 LLVM_LIB_PATH = "/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"
 #: Where Debian/Ubuntu put libLLVM 19 (Dr.Jit's JIT crashes with LLVM 14/15); the first that exists is used
 #: unless DRJIT_LIBLLVM_PATH is already set.
-LLVM_LIB_CANDIDATES = (LLVM_LIB_PATH, "/usr/lib/aarch64-linux-gnu/libLLVM.so.19.1", "/usr/lib/llvm-19/lib/libLLVM.so.1",
-                       "/usr/lib/llvm-19/lib/libLLVM-19.so")
+LLVM_LIB_CANDIDATES = (
+    LLVM_LIB_PATH,
+    "/usr/lib/aarch64-linux-gnu/libLLVM.so.19.1",
+    "/usr/lib/llvm-19/lib/libLLVM.so.1",
+    "/usr/lib/llvm-19/lib/libLLVM-19.so",
+)
 SCALAR_SPECTRAL = "scalar_spectral_polarized"
 LLVM_SPECTRAL = "llvm_ad_spectral_polarized"
 LLVM_MONO = "llvm_ad_mono_polarized"
@@ -357,7 +362,11 @@ def emitter_specs(lights: LightRig) -> dict[str, dict]:
         pos = np.asarray(light.position_world, dtype=np.float64)
         if light.kind == "point":
             value = (color * light.power_w / (4.0 * math.pi)).tolist()
-            out[f"light_{i}"] = {"type": "point", "position": pos.tolist(), "intensity": {"type": "rgb", "value": value}}
+            out[f"light_{i}"] = {
+                "type": "point",
+                "position": pos.tolist(),
+                "intensity": {"type": "rgb", "value": value},
+            }
         elif light.kind == "area":
             if light.size_m <= 0:
                 raise ValueError(f"mitsuba_render.py: area light {i} has size_m={light.size_m}")
@@ -370,7 +379,10 @@ def emitter_specs(lights: LightRig) -> dict[str, dict]:
         else:
             raise ValueError(f"mitsuba_render.py: unknown light kind {light.kind!r}")
     if max(lights.ambient_rgb) > 0:
-        out["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": list(map(float, lights.ambient_rgb))}}
+        out["ambient"] = {
+            "type": "constant",
+            "radiance": {"type": "rgb", "value": list(map(float, lights.ambient_rgb))},
+        }
     return out
 
 
@@ -397,8 +409,14 @@ def _mesh(name: str, vertices: np.ndarray, faces: np.ndarray, normals, uv, bsdf:
 
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(_to_mitsuba_spec(bsdf))
-    mesh = mi.Mesh(name, len(vertices), len(faces), has_vertex_normals=normals is not None,
-                   has_vertex_texcoords=uv is not None, props=props)
+    mesh = mi.Mesh(
+        name,
+        len(vertices),
+        len(faces),
+        has_vertex_normals=normals is not None,
+        has_vertex_texcoords=uv is not None,
+        props=props,
+    )
     params = mi.traverse(mesh)
     f_type, u_type = type(params["vertex_positions"]), type(params["faces"])
     params["vertex_positions"] = f_type(np.ascontiguousarray(vertices, dtype=np.float32).ravel())
@@ -417,7 +435,12 @@ def _sensor(camera: Camera, samples: int, pixel_centre: bool) -> dict:
 
     p = perspective_params(camera)
     p["to_world"] = mi.ScalarTransform4f(p.pop("to_world_matrix").tolist())
-    p["film"] = {"type": "hdrfilm", "width": int(camera.width), "height": int(camera.height), "rfilter": {"type": "box"}}
+    p["film"] = {
+        "type": "hdrfilm",
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "rfilter": {"type": "box"},
+    }
     if pixel_centre:
         p["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
     else:
@@ -432,8 +455,16 @@ def _shape_dicts(asset: ObjectAsset, cfg: PolarizationConfig) -> tuple[dict, lis
         uv = part.uv if (part.uv is not None and part.material.texture_rgb is not None) else None
         v, f, n, uv = shading_mesh(part.vertices_world, part.faces, uv, cfg.normals, cfg.crease_angle_deg)
         shapes[f"part_{i}"] = _mesh(f"part_{i}", v, f, n, uv, bsdf)
-        mapping.append({"part": i, "name": part.name, "category": part.material.category, "bsdf": bsdf["type"],
-                        "alpha": bsdf.get("alpha"), "textured": uv is not None})
+        mapping.append(
+            {
+                "part": i,
+                "name": part.name,
+                "category": part.material.category,
+                "bsdf": bsdf["type"],
+                "alpha": bsdf.get("alpha"),
+                "textured": uv is not None,
+            }
+        )
     return shapes, mapping
 
 
@@ -445,7 +476,9 @@ def _render_channels(scene, sensor_index: int, seed: int) -> dict[str, np.ndarra
     return {name: np.array(b, dtype=np.float32) for name, b in bitmap.split()}
 
 
-def render_mask(asset: ObjectAsset, cameras: tuple[Camera, ...] | list[Camera], cfg: PolarizationConfig) -> list[np.ndarray]:
+def render_mask(
+    asset: ObjectAsset, cameras: tuple[Camera, ...] | list[Camera], cfg: PolarizationConfig
+) -> list[np.ndarray]:
     """Object masks [H,W] bool, one ray through each pixel centre, through the same Mitsuba cameras."""
     select_variant(cfg.variant, cfg.spectral)
     import mitsuba as mi
@@ -470,8 +503,9 @@ def _write_png_mask(path: Path, mask: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def build_scene(asset: ObjectAsset, cameras: tuple[Camera, ...] | list[Camera], lights: LightRig,
-                cfg: PolarizationConfig):
+def build_scene(
+    asset: ObjectAsset, cameras: tuple[Camera, ...] | list[Camera], lights: LightRig, cfg: PolarizationConfig
+):
     """(mi.Scene with one sensor per camera, material mapping list); the variant must already be set."""
     import mitsuba as mi
 
@@ -518,8 +552,10 @@ def render(ctx: SensorContext, cfg: PolarizationConfig) -> SensorOutput:
         view_seconds.append(time.perf_counter() - t)
         files = {}
         name = f"polarization/{k:04d}"
-        write_exr(ctx.out_dir / f"{name}_stokes.exr",
-                  {f"S{j}.{c}": stokes_rgb[..., ci, j] for j in range(n_comp) for ci, c in enumerate("RGB")})
+        write_exr(
+            ctx.out_dir / f"{name}_stokes.exr",
+            {f"S{j}.{c}": stokes_rgb[..., ci, j] for j in range(n_comp) for ci, c in enumerate("RGB")},
+        )
         files["stokes"] = f"{name}_stokes.exr"
         lum = pol.stokes_luminance(stokes_rgb)  # [H, W, 4]
         write_exr(ctx.out_dir / f"{name}_dolp.exr", {"Y": pol.dolp(lum)})
@@ -546,7 +582,9 @@ def render(ctx: SensorContext, cfg: PolarizationConfig) -> SensorOutput:
         "conventions": dict(CONVENTIONS),
         "channels": {
             "stokes": [f"S{j}.{c}" for j in range(n_comp) for c in "RGB"],
-            "dolp": ["Y"], "aolp": ["Y"], "pol_XXX": ["R", "G", "B"],
+            "dolp": ["Y"],
+            "aolp": ["Y"],
+            "pol_XXX": ["R", "G", "B"],
         },
         "seconds_scene_build": round(build_s, 3),
         "seconds_per_view": [round(s, 3) for s in view_seconds],

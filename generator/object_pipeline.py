@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import dataset_format as fmt
 from polysense.core import frames
 from polysense.core.cameras import sample_cameras
@@ -57,8 +58,11 @@ def write_ground_truth_mesh(asset: ObjectAsset, out_dir: Path, write_glb: bool) 
                 tex = Image.fromarray(m.texture_rgb)
             srgb = [float(c) ** (1 / 2.2) for c in m.base_color_rgb]
             pbr = trimesh.visual.material.PBRMaterial(
-                name=f"{m.category}_{i}", baseColorFactor=[*srgb, 1.0 - 0.7 * m.transmission],
-                metallicFactor=m.metallic, roughnessFactor=m.roughness, baseColorTexture=tex,
+                name=f"{m.category}_{i}",
+                baseColorFactor=[*srgb, 1.0 - 0.7 * m.transmission],
+                metallicFactor=m.metallic,
+                roughnessFactor=m.roughness,
+                baseColorTexture=tex,
             )
             visual = trimesh.visual.TextureVisuals(uv=part.uv, material=pbr) if part.uv is not None else None
             mesh = trimesh.Trimesh(v, part.faces, process=False)
@@ -153,7 +157,9 @@ def generate_object(item: SourceItem, cfg: GenerateConfig, root: Path, on_stage=
             "family": asset.family,
             "shape_tags": list(asset.shape_tags),
             "categories": asset.categories,
-            "parts": [{"name": p.name, "faces": int(len(p.faces)), "material": p.material.to_json()} for p in asset.parts],
+            "parts": [
+                {"name": p.name, "faces": int(len(p.faces)), "material": p.material.to_json()} for p in asset.parts
+            ],
             "normalization": {
                 "world_from_source": np.asarray(asset.world_from_source).tolist(),
                 "rule": "largest bbox side = 1, bbox centred at origin, Z up",

@@ -102,9 +102,7 @@ def polarizer_images_reference(stokes: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
-def stokes_from_polarizer_images(
-    i000: np.ndarray, i045: np.ndarray, i090: np.ndarray, i135: np.ndarray
-) -> np.ndarray:
+def stokes_from_polarizer_images(i000: np.ndarray, i045: np.ndarray, i090: np.ndarray, i135: np.ndarray) -> np.ndarray:
     """Linear Stokes [..., 3] from the four polarizer images (each [...]): S0 = 1/2 sum, S1 = I0 - I90,
     S2 = I45 - I135."""
     imgs = [np.asarray(a, dtype=np.float64) for a in (i000, i045, i090, i135)]

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 import trimesh
+
 from polysense.core.seeding import rng_for
 from polysense.generator.asset import ObjectAsset, Part, normalization_transform
 from polysense.generator.materials import sample_material
@@ -78,10 +79,19 @@ def cup(rng: np.random.Generator) -> MeshList:
     radius, height = rng.uniform(0.3, 0.5), rng.uniform(0.6, 1.1)
     wall = rng.uniform(0.015, 0.04)  # thin shell
     profile = np.array(
-        [[0, 0], [radius, 0], [radius * rng.uniform(1.0, 1.25), height], [radius - wall, height], [radius - wall, wall], [0, wall]]
+        [
+            [0, 0],
+            [radius, 0],
+            [radius * rng.uniform(1.0, 1.25), height],
+            [radius - wall, height],
+            [radius - wall, wall],
+            [0, wall],
+        ]
     )
     body = trimesh.creation.revolve(profile, sections=48)
-    handle = trimesh.creation.torus(major_radius=height * 0.28, minor_radius=wall * 1.6, major_sections=32, minor_sections=10)
+    handle = trimesh.creation.torus(
+        major_radius=height * 0.28, minor_radius=wall * 1.6, major_sections=32, minor_sections=10
+    )
     tf = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
     tf[:3, 3] = [radius + height * 0.2, 0.0, height * 0.5]
     return [_mesh(body), _mesh(handle.apply_transform(tf))]
@@ -91,7 +101,11 @@ def table(rng: np.random.Generator) -> MeshList:
     w, d, h = rng.uniform(0.8, 1.2), rng.uniform(0.5, 1.0), rng.uniform(0.5, 0.9)
     top_t = rng.uniform(0.03, 0.08)
     leg_r = rng.uniform(0.012, 0.035)  # thin rods
-    out = [_mesh(trimesh.creation.box(extents=[w, d, top_t], transform=trimesh.transformations.translation_matrix([0, 0, h])))]
+    out = [
+        _mesh(
+            trimesh.creation.box(extents=[w, d, top_t], transform=trimesh.transformations.translation_matrix([0, 0, h]))
+        )
+    ]
     inset = rng.uniform(0.05, 0.15)
     for sx in (-1, 1):
         for sy in (-1, 1):
@@ -130,7 +144,12 @@ def gear(rng: np.random.Generator) -> MeshList:
     phase = (np.arange(n) % 8) / 8.0
     r_out = np.where((phase >= 0.125) & (phase < 0.5), r_tip, r_root)
     rings = [(r_in, 0.0), (r_out, 0.0), (r_out, thick), (r_in, thick)]  # bottom-in, bottom-out, top-out, top-in
-    verts = np.concatenate([np.stack([np.broadcast_to(rr, n) * np.cos(theta), np.broadcast_to(rr, n) * np.sin(theta), np.full(n, z)], 1) for rr, z in rings])
+    verts = np.concatenate(
+        [
+            np.stack([np.broadcast_to(rr, n) * np.cos(theta), np.broadcast_to(rr, n) * np.sin(theta), np.full(n, z)], 1)
+            for rr, z in rings
+        ]
+    )
     faces = []
     k = np.arange(n)
     k1 = (k + 1) % n
@@ -203,8 +222,14 @@ def make_procedural_asset(uid: str, dataset_seed: int, category: str | None = No
         v_world = v @ norm[:3, :3].T + norm[:3, 3]
         mat = sample_material(material_rng, category)
         parts.append(Part(v_world, np.asarray(f, np.int64), mat, uv=spherical_uv(v_world), name=f"{family}_{i}"))
-    return ObjectAsset(uid=uid, source=f"procedural:{family}", parts=tuple(parts), world_from_source=norm,
-                       family=family, shape_tags=SHAPE_TAGS[family])
+    return ObjectAsset(
+        uid=uid,
+        source=f"procedural:{family}",
+        parts=tuple(parts),
+        world_from_source=norm,
+        family=family,
+        shape_tags=SHAPE_TAGS[family],
+    )
 
 
 def procedural_uids(count: int, families: tuple[str, ...] | None = None, start: int = 0) -> list[str]:
@@ -214,4 +239,3 @@ def procedural_uids(count: int, families: tuple[str, ...] | None = None, start: 
         if f not in FAMILIES:
             raise ValueError(f"unknown procedural family {f!r}; known: {sorted(FAMILIES)}")
     return [procedural_uid(fams[i % len(fams)], i) for i in range(start, start + count)]
-

@@ -16,10 +16,11 @@ import traceback
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
+from tqdm import tqdm
+
 from polysense.core import dataset_format as fmt
 from polysense.generator.config import GenerateConfig, config_from_json
 from polysense.generator.sources import SourceItem, resolve_source
-from tqdm import tqdm
 
 
 @dataclasses.dataclass
@@ -31,8 +32,13 @@ class RunSummary:
 
 
 def _error_record(item: SourceItem, error: str, detail: str = "") -> dict:
-    return {"uid": item.uid, "file": item.path or f"procedural:{item.uid}", "error": error, "detail": detail[-4000:],
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    return {
+        "uid": item.uid,
+        "file": item.path or f"procedural:{item.uid}",
+        "error": error,
+        "detail": detail[-4000:],
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
 
 
 def _clean_inherited_sys_path() -> None:

@@ -11,6 +11,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core.cameras import Camera
 from polysense.core.seeding import rng_for
 from polysense.generator.asset import ObjectAsset

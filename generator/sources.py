@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
 from polysense.generator.procedural import make_procedural_asset, procedural_uids
@@ -63,7 +64,11 @@ def resolve_source(source: str, count: int, procedural_families: tuple[str, ...]
             paths = sorted(q for q in p.rglob("*") if q.suffix.lower() in MESH_EXTENSIONS and q.is_file())
         elif p.suffix.lower() == ".txt" and p.is_file():
             lines = [ln.strip() for ln in p.read_text().splitlines()]
-            paths = [Path(ln).expanduser() if Path(ln).is_absolute() else p.parent / ln for ln in lines if ln and not ln.startswith("#")]
+            paths = [
+                Path(ln).expanduser() if Path(ln).is_absolute() else p.parent / ln
+                for ln in lines
+                if ln and not ln.startswith("#")
+            ]
         else:
             paths = [p]
     if count > 0:
@@ -121,9 +126,14 @@ def _material_from_trimesh(visual, label: str) -> tuple[Material, np.ndarray | N
         category = "glossy_plastic"
     else:
         category = "textureless"
-    material = Material(category, tuple(float(c) for c in (base if texture is None else np.ones(3) * base)),
-                        roughness=float(np.clip(roughness, 0, 1)), metallic=float(np.clip(metallic, 0, 1)),
-                        texture_rgb=texture, name=label)
+    material = Material(
+        category,
+        tuple(float(c) for c in (base if texture is None else np.ones(3) * base)),
+        roughness=float(np.clip(roughness, 0, 1)),
+        metallic=float(np.clip(metallic, 0, 1)),
+        texture_rgb=texture,
+        name=label,
+    )
     return material, uv, vcol
 
 
@@ -136,7 +146,7 @@ def _missing_obj_textures(path: Path) -> list[str]:
         return missing
     for line in text.splitlines():
         if line.startswith("mtllib "):
-            mtl = path.parent / line[len("mtllib "):].strip()
+            mtl = path.parent / line[len("mtllib ") :].strip()
             if not mtl.is_file():
                 missing.append(f"material library {mtl.name}")
                 continue
@@ -173,8 +183,13 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
 
         for i, (v, f, info) in enumerate(load_fbx_parts(path)):
             base = tuple(float(c) for c in info.get("base_color", (0.8, 0.8, 0.8)))[:3]
-            mat = Material("metal" if info.get("metallic", 0) > 0.5 else "textureless", base,
-                           roughness=float(info.get("roughness", 0.6)), metallic=float(info.get("metallic", 0.0)), name=f"fbx_{i}")
+            mat = Material(
+                "metal" if info.get("metallic", 0) > 0.5 else "textureless",
+                base,
+                roughness=float(info.get("roughness", 0.6)),
+                metallic=float(info.get("metallic", 0.0)),
+                name=f"fbx_{i}",
+            )
             raw_parts.append((np.asarray(v, float), np.asarray(f, np.int64), mat, None, None, f"part_{i}"))
     else:
         import trimesh
@@ -210,5 +225,11 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
         Part(frames.transform_points(world_from_source, v), f, mat, uv=uv, vertex_colors_rgb=vcol, name=name)
         for v, f, mat, uv, vcol, name in raw_parts
     )
-    return ObjectAsset(uid=uid, source=str(path), parts=parts, world_from_source=world_from_source,
-                       family=f"file{ext}", warnings=tuple(warnings))
+    return ObjectAsset(
+        uid=uid,
+        source=str(path),
+        parts=parts,
+        world_from_source=world_from_source,
+        family=f"file{ext}",
+        warnings=tuple(warnings),
+    )

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 
 

@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 import torch
+
 from polysense.model.network import ModelConfig, ReconNet
 
 #: The shipped checkpoint (trained with ``polysense train --preset cpu``).
@@ -24,7 +25,9 @@ def config_path(weights_path: str | os.PathLike) -> Path:
     return Path(weights_path).with_suffix(".json")
 
 
-def _atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str] | None = None) -> None:
+def _atomic_save_safetensors(
+    tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str] | None = None
+) -> None:
     from safetensors.torch import save_file
 
     tmp = path.with_name(path.name + ".partial")
@@ -88,7 +91,9 @@ def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
     return cfg, data.get("meta", {})
 
 
-def load_model(path: str | os.PathLike | None = None, device: str | torch.device = "cpu") -> tuple[ReconNet, ModelConfig]:
+def load_model(
+    path: str | os.PathLike | None = None, device: str | torch.device = "cpu"
+) -> tuple[ReconNet, ModelConfig]:
     """``(model in eval mode, config)`` from a safetensors checkpoint (default: the shipped one)."""
     path = Path(path) if path is not None else DEFAULT_CHECKPOINT
     if not path.is_file():
@@ -99,7 +104,9 @@ def load_model(path: str | os.PathLike | None = None, device: str | torch.device
     model = ReconNet(cfg)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise ValueError(f"{path}: weights do not match the config (missing {missing[:5]}, unexpected {unexpected[:5]})")
+        raise ValueError(
+            f"{path}: weights do not match the config (missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
     return model.to(device).eval(), cfg
 
 
@@ -117,7 +124,9 @@ def save_optimizer(path: str | os.PathLike, optimizer: torch.optim.Optimizer, ex
     if not tensors:
         tensors["__empty__"] = torch.zeros(1)
     _atomic_save_safetensors(tensors, path)
-    _atomic_write_json(config_path(path), {"param_groups": sd["param_groups"], "scalars": scalars, "extra": extra or {}})
+    _atomic_write_json(
+        config_path(path), {"param_groups": sd["param_groups"], "scalars": scalars, "extra": extra or {}}
+    )
 
 
 def load_optimizer(path: str | os.PathLike, optimizer: torch.optim.Optimizer) -> dict:

@@ -74,7 +74,9 @@ class GaussianSet:
     @staticmethod
     def empty(device: torch.device | str = "cpu") -> GaussianSet:
         z = lambda *s: torch.zeros(*s, device=device)  # noqa: E731
-        return GaussianSet(z(0, 3), z(0, 4), z(0, 3), z(0), z(0, 3), z(0), torch.zeros(0, dtype=torch.long, device=device), z(0))
+        return GaussianSet(
+            z(0, 3), z(0, 4), z(0, 3), z(0), z(0, 3), z(0), torch.zeros(0, dtype=torch.long, device=device), z(0)
+        )
 
     def covariances(self) -> Tensor:
         """[N, 3, 3] covariance R diag(s^2) R^T."""

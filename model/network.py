@@ -35,8 +35,9 @@ import math
 
 import torch
 import torch.nn.functional as F
-from polysense.model.gaussians import GaussianSet, quat_wxyz_to_matrix
 from torch import Tensor, nn
+
+from polysense.model.gaussians import GaussianSet, quat_wxyz_to_matrix
 
 #: Per-pixel head channels: point 3, confidence 1, normal 3, fg 1, scale 3, quat 4, opacity 1, colour 3.
 PIXEL_CHANNELS = 19
@@ -102,8 +103,10 @@ class ModelConfig:
         if self.dim % self.heads:
             raise ValueError(f"ModelConfig: dim {self.dim} is not divisible by heads {self.heads}")
         if self.detail_channels and self.patch % (1 << (len(self.detail_channels) - 1)):
-            raise ValueError(f"ModelConfig: patch {self.patch} is not divisible by 2**{len(self.detail_channels) - 1} "
-                             f"(detail_channels {self.detail_channels})")
+            raise ValueError(
+                f"ModelConfig: patch {self.patch} is not divisible by 2**{len(self.detail_channels) - 1} "
+                f"(detail_channels {self.detail_channels})"
+            )
 
 
 @dataclasses.dataclass
@@ -216,8 +219,14 @@ class DetailBranch(nn.Module):
         self.enc = nn.ModuleList()
         prev = in_channels
         for i, c in enumerate(channels):
-            self.enc.append(nn.Sequential(nn.Conv2d(prev, c, 3, stride=1 if i == 0 else 2, padding=1), nn.GELU(),
-                                          nn.Conv2d(c, c, 3, padding=1), nn.GELU()))
+            self.enc.append(
+                nn.Sequential(
+                    nn.Conv2d(prev, c, 3, stride=1 if i == 0 else 2, padding=1),
+                    nn.GELU(),
+                    nn.Conv2d(c, c, 3, padding=1),
+                    nn.GELU(),
+                )
+            )
             prev = c
         self.from_tokens = nn.Conv2d(token_dim, channels[-1], 1)
         self.dec = nn.ModuleList(nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.GELU()) for c in channels)
@@ -273,8 +282,9 @@ class ReconNet(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
         with torch.no_grad():  # spread the G Gaussians of a query a little at init
-            self.query_out.bias.view(cfg.gaussians_per_query, QUERY_CHANNELS)[:, :3] = torch.randn(
-                cfg.gaussians_per_query, 3, generator=torch.Generator().manual_seed(0)) * 0.05
+            self.query_out.bias.view(cfg.gaussians_per_query, QUERY_CHANNELS)[:, :3] = (
+                torch.randn(cfg.gaussians_per_query, 3, generator=torch.Generator().manual_seed(0)) * 0.05
+            )
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -282,7 +292,9 @@ class ReconNet(nn.Module):
     def forward(self, images: Tensor) -> ReconOutput:
         cfg = self.cfg
         if images.ndim != 5 or images.shape[2] != cfg.in_channels:
-            raise ValueError(f"model/network.py: expected images [B, V, {cfg.in_channels}, H, W], got {tuple(images.shape)}")
+            raise ValueError(
+                f"model/network.py: expected images [B, V, {cfg.in_channels}, H, W], got {tuple(images.shape)}"
+            )
         b, v, c, H, W = images.shape
         p = cfg.patch
         if H % p or W % p:
@@ -332,7 +344,9 @@ class ReconNet(nn.Module):
         # per-pixel activations; every view's points start on its own pixel rays at the prior depth
         u = (torch.arange(W, device=images.device) + 0.5 - W / 2) / (cfg.focal_frac_prior * W)
         vv = (torch.arange(H, device=images.device) + 0.5 - H / 2) / (cfg.focal_frac_prior * W)
-        ray = torch.stack([u[None, :].expand(H, W), vv[:, None].expand(H, W), torch.ones(H, W, device=images.device)], -1)
+        ray = torch.stack(
+            [u[None, :].expand(H, W), vv[:, None].expand(H, W), torch.ones(H, W, device=images.device)], -1
+        )
         z = cfg.depth_prior + raw[..., 2]
         points_own = ray * z[..., None] + torch.cat([raw[..., :2], torch.zeros_like(raw[..., :1])], -1)
         confidence = 1.0 + torch.exp(raw[..., 3].clamp(max=10.0))
@@ -366,11 +380,24 @@ class ReconNet(nn.Module):
         query_rgb = torch.sigmoid(qraw[..., 11:14])
         flat = lambda t: t.reshape(b, cfg.num_queries * g, *t.shape[3:])  # noqa: E731
         return ReconOutput(
-            points_own=points_own, normals_own=normals_own, pixel_quats_own_wxyz=quats_own, points_cam0=points, confidence=confidence, normals_cam0=normals, fg_logit=fg_logit,
-            pixel_scales=pixel_scales, pixel_quats_wxyz=pixel_quats, pixel_opacity=pixel_opacity, pixel_rgb=pixel_rgb,
-            cam0_from_cam=cam0_from_cam, focal_frac=focal_frac,
-            query_means=flat(query_means), query_scales=flat(query_scales), query_quats_wxyz=flat(query_quats),
-            query_opacity=flat(query_opacity), query_rgb=flat(query_rgb),
+            points_own=points_own,
+            normals_own=normals_own,
+            pixel_quats_own_wxyz=quats_own,
+            points_cam0=points,
+            confidence=confidence,
+            normals_cam0=normals,
+            fg_logit=fg_logit,
+            pixel_scales=pixel_scales,
+            pixel_quats_wxyz=pixel_quats,
+            pixel_opacity=pixel_opacity,
+            pixel_rgb=pixel_rgb,
+            cam0_from_cam=cam0_from_cam,
+            focal_frac=focal_frac,
+            query_means=flat(query_means),
+            query_scales=flat(query_scales),
+            query_quats_wxyz=flat(query_quats),
+            query_opacity=flat(query_opacity),
+            query_rgb=flat(query_rgb),
         )
 
 
@@ -378,8 +405,15 @@ def quat_mul_wxyz(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product a * b of quaternions [..., 4] (w, x, y, z)."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
 
 
 def matrix_to_quat_wxyz(R: Tensor) -> Tensor:
@@ -392,12 +426,15 @@ def matrix_to_quat_wxyz(R: Tensor) -> Tensor:
     d = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
     r = 0.5 * torch.sqrt(d.clamp_min(1e-12))  # the component each formula solves for first
     f = 0.25 / r
-    cand = torch.stack([
-        torch.stack([r[..., 0], (m21 - m12) * f[..., 0], (m02 - m20) * f[..., 0], (m10 - m01) * f[..., 0]], -1),
-        torch.stack([(m21 - m12) * f[..., 1], r[..., 1], (m01 + m10) * f[..., 1], (m02 + m20) * f[..., 1]], -1),
-        torch.stack([(m02 - m20) * f[..., 2], (m01 + m10) * f[..., 2], r[..., 2], (m12 + m21) * f[..., 2]], -1),
-        torch.stack([(m10 - m01) * f[..., 3], (m02 + m20) * f[..., 3], (m12 + m21) * f[..., 3], r[..., 3]], -1),
-    ], -2)  # [..., 4 formulas, 4]
+    cand = torch.stack(
+        [
+            torch.stack([r[..., 0], (m21 - m12) * f[..., 0], (m02 - m20) * f[..., 0], (m10 - m01) * f[..., 0]], -1),
+            torch.stack([(m21 - m12) * f[..., 1], r[..., 1], (m01 + m10) * f[..., 1], (m02 + m20) * f[..., 1]], -1),
+            torch.stack([(m02 - m20) * f[..., 2], (m01 + m10) * f[..., 2], r[..., 2], (m12 + m21) * f[..., 2]], -1),
+            torch.stack([(m10 - m01) * f[..., 3], (m02 + m20) * f[..., 3], (m12 + m21) * f[..., 3], r[..., 3]], -1),
+        ],
+        -2,
+    )  # [..., 4 formulas, 4]
     best = d.argmax(-1)[..., None, None].expand(*d.shape[:-1], 1, 4)
     q = torch.gather(cand, -2, best).squeeze(-2)
     q = torch.where(q[..., :1] < 0, -q, q)
@@ -416,8 +453,9 @@ def surfel_quats_wxyz(normals: Tensor) -> Tensor:
     return torch.where((1.0 - nz)[..., None] < 1e-6, ident, quat_mul_wxyz(arc, flip))
 
 
-def compose_cam0(points_own: Tensor, normals_own: Tensor, quats_own_wxyz: Tensor,
-                 cam0_from_cam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def compose_cam0(
+    points_own: Tensor, normals_own: Tensor, quats_own_wxyz: Tensor, cam0_from_cam: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """Own-frame per-pixel points / normals / Gaussian rotations [B, V, H, W, .] moved into view 0's frame."""
     R, t = cam0_from_cam[..., :3, :3], cam0_from_cam[..., :3, 3]  # [B, V, 3, 3], [B, V, 3]
     points = torch.einsum("bvij,bvhwj->bvhwi", R, points_own) + t[:, :, None, None, :]
@@ -426,8 +464,17 @@ def compose_cam0(points_own: Tensor, normals_own: Tensor, quats_own_wxyz: Tensor
     return points, normals, quat_mul_wxyz(q, quats_own_wxyz)
 
 
-_PER_VIEW_FIELDS = ("points_own", "normals_own", "pixel_quats_own_wxyz", "confidence", "fg_logit", "pixel_scales",
-                    "pixel_opacity", "pixel_rgb", "focal_frac")
+_PER_VIEW_FIELDS = (
+    "points_own",
+    "normals_own",
+    "pixel_quats_own_wxyz",
+    "confidence",
+    "fg_logit",
+    "pixel_scales",
+    "pixel_opacity",
+    "pixel_rgb",
+    "focal_frac",
+)
 
 
 def concat_views(parts: list[ReconOutput]) -> ReconOutput:
@@ -438,17 +485,28 @@ def concat_views(parts: list[ReconOutput]) -> ReconOutput:
     fields = {f: torch.cat([getattr(p, f) for p in parts], 1) for f in _PER_VIEW_FIELDS}
     v = fields["points_own"].shape[1]
     eye = torch.eye(4, dtype=first.points_own.dtype, device=first.points_own.device).expand(1, v, 4, 4).clone()
-    return dataclasses.replace(first, **fields, points_cam0=fields["points_own"], normals_cam0=torch.cat([p.normals_own for p in parts], 1),
-                               pixel_quats_wxyz=fields["pixel_quats_own_wxyz"], cam0_from_cam=eye)
+    return dataclasses.replace(
+        first,
+        **fields,
+        points_cam0=fields["points_own"],
+        normals_cam0=torch.cat([p.normals_own for p in parts], 1),
+        pixel_quats_wxyz=fields["pixel_quats_own_wxyz"],
+        cam0_from_cam=eye,
+    )
 
 
 def forward_views_separately(model: ReconNet, images: Tensor) -> ReconOutput:
     """Run ``images`` [1, V, C, H, W] as V single-view inputs (one batch of V items) and join them with
     :func:`concat_views`: each view's geometry in its own frame, the query Gaussians from view 0 alone."""
     if images.ndim != 5 or images.shape[0] != 1:
-        raise ValueError(f"model/network.py: forward_views_separately expects [1, V, C, H, W], got {tuple(images.shape)}")
+        raise ValueError(
+            f"model/network.py: forward_views_separately expects [1, V, C, H, W], got {tuple(images.shape)}"
+        )
     out = model(images[0][:, None])  # [V, 1, ...]
-    parts = [ReconOutput(**{f.name: getattr(out, f.name)[i:i + 1] for f in dataclasses.fields(out)}) for i in range(images.shape[1])]
+    parts = [
+        ReconOutput(**{f.name: getattr(out, f.name)[i : i + 1] for f in dataclasses.fields(out)})
+        for i in range(images.shape[1])
+    ]
     return concat_views(parts)
 
 
@@ -457,12 +515,14 @@ def with_poses(out: ReconOutput, cam0_from_cam: Tensor) -> ReconOutput:
     own-frame ones (the query Gaussians live in view 0's frame and stay)."""
     cam0_from_cam = cam0_from_cam.to(out.points_own.device, out.points_own.dtype)
     points, normals, quats = compose_cam0(out.points_own, out.normals_own, out.pixel_quats_own_wxyz, cam0_from_cam)
-    return dataclasses.replace(out, points_cam0=points, normals_cam0=normals, pixel_quats_wxyz=quats,
-                               cam0_from_cam=cam0_from_cam)
+    return dataclasses.replace(
+        out, points_cam0=points, normals_cam0=normals, pixel_quats_wxyz=quats, cam0_from_cam=cam0_from_cam
+    )
 
 
-def pixel_gaussian_set(out: ReconOutput, item: int = 0, include_queries: bool = True,
-                       min_opacity: float = 0.0) -> GaussianSet:
+def pixel_gaussian_set(
+    out: ReconOutput, item: int = 0, include_queries: bool = True, min_opacity: float = 0.0
+) -> GaussianSet:
     """Flatten batch item ``item`` into a GaussianSet (pixel-aligned Gaussians of every view + query Gaussians).
 
     Pixel Gaussians: opacity = pixel opacity x foreground probability (background pixels become transparent);
@@ -477,17 +537,32 @@ def pixel_gaussian_set(out: ReconOutput, item: int = 0, include_queries: bool = 
     footprint = (pts_own[..., 2].abs() / focal_px).reshape(-1)
     opacity = (out.pixel_opacity[item] * out.fg_prob[item]).reshape(-1)
     view_index = torch.arange(v, device=means.device).repeat_interleave(H * W)
-    parts = [GaussianSet(means=means, quats_wxyz=out.pixel_quats_wxyz[item].reshape(-1, 4),
-                         scales=out.pixel_scales[item].reshape(-1, 3), opacities=opacity,
-                         colors_rgb=out.pixel_rgb[item].reshape(-1, 3), confidence=out.confidence[item].reshape(-1),
-                         view_index=view_index, footprint=footprint)]
+    parts = [
+        GaussianSet(
+            means=means,
+            quats_wxyz=out.pixel_quats_wxyz[item].reshape(-1, 4),
+            scales=out.pixel_scales[item].reshape(-1, 3),
+            opacities=opacity,
+            colors_rgb=out.pixel_rgb[item].reshape(-1, 3),
+            confidence=out.confidence[item].reshape(-1),
+            view_index=view_index,
+            footprint=footprint,
+        )
+    ]
     if include_queries:
         n = out.query_means.shape[1]
-        parts.append(GaussianSet(means=out.query_means[item], quats_wxyz=out.query_quats_wxyz[item],
-                                 scales=out.query_scales[item], opacities=out.query_opacity[item],
-                                 colors_rgb=out.query_rgb[item], confidence=out.query_opacity[item],
-                                 view_index=torch.full((n,), -1, dtype=torch.long, device=means.device),
-                                 footprint=torch.zeros(n, device=means.device)))
+        parts.append(
+            GaussianSet(
+                means=out.query_means[item],
+                quats_wxyz=out.query_quats_wxyz[item],
+                scales=out.query_scales[item],
+                opacities=out.query_opacity[item],
+                colors_rgb=out.query_rgb[item],
+                confidence=out.query_opacity[item],
+                view_index=torch.full((n,), -1, dtype=torch.long, device=means.device),
+                footprint=torch.zeros(n, device=means.device),
+            )
+        )
     gs = GaussianSet.cat(parts)
     if min_opacity > 0:
         gs = gs.index(gs.opacities >= min_opacity)

@@ -37,8 +37,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from polysense.core import frames
 from torch import Tensor, nn
+
+from polysense.core import frames
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,15 +67,28 @@ class AzimuthPairNet(nn.Module):
         c = cfg.width
 
         def block(i: int, o: int) -> nn.Sequential:
-            return nn.Sequential(nn.Conv2d(i, o, 3, 2, 1), nn.GroupNorm(8, o), nn.GELU(),
-                                 nn.Conv2d(o, o, 3, 1, 1), nn.GroupNorm(8, o), nn.GELU())
-        self.net = nn.Sequential(block(6, c), block(c, 2 * c), block(2 * c, 4 * c), block(4 * c, 4 * c),
-                                 nn.AdaptiveAvgPool2d(1), nn.Flatten())
+            return nn.Sequential(
+                nn.Conv2d(i, o, 3, 2, 1),
+                nn.GroupNorm(8, o),
+                nn.GELU(),
+                nn.Conv2d(o, o, 3, 1, 1),
+                nn.GroupNorm(8, o),
+                nn.GELU(),
+            )
+
+        self.net = nn.Sequential(
+            block(6, c),
+            block(c, 2 * c),
+            block(2 * c, 4 * c),
+            block(4 * c, 4 * c),
+            nn.AdaptiveAvgPool2d(1),
+            nn.Flatten(),
+        )
         self.head = nn.Sequential(nn.Linear(4 * c, 256), nn.GELU(), nn.Linear(256, cfg.bins + 2))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         y = self.head(self.net(x))
-        return y[:, : self.cfg.bins], torch.tanh(y[:, self.cfg.bins:])
+        return y[:, : self.cfg.bins], torch.tanh(y[:, self.cfg.bins :])
 
 
 def foreground_box(mask: np.ndarray) -> np.ndarray:
@@ -133,7 +147,7 @@ def pair_log_probs(model: AzimuthPairNet, rgb: Tensor, batch: int = 128) -> tupl
     logp, sin_el = np.zeros((v, v, cfg.bins)), np.zeros((v, v, 2))
     with torch.inference_mode():
         for s in range(0, len(pairs), batch):
-            p = pairs[s:s + batch]
+            p = pairs[s : s + batch]
             lp, se = symmetric_log_probs(model, torch.cat([crops[p[:, 0]], crops[p[:, 1]]], 1))
             logp[p[:, 0], p[:, 1]], sin_el[p[:, 0], p[:, 1]] = lp.double().numpy(), se.double().numpy()
     return logp, sin_el
@@ -165,8 +179,9 @@ def synchronize_exhaustive(logp: np.ndarray) -> np.ndarray:
     return best
 
 
-def synchronize(logp: np.ndarray, rng: np.random.Generator | None = None, starts: int = 32,
-                max_sweeps: int = 20) -> np.ndarray:
+def synchronize(
+    logp: np.ndarray, rng: np.random.Generator | None = None, starts: int = 32, max_sweeps: int = 20
+) -> np.ndarray:
     """Azimuth bins a [V] (a_0 = 0) of all views jointly: for V <= 4 exact (vectorized enumeration), else
     coordinate ascent over one view at a time, started from the direct readings a_j = argmax logp[0, j] and
     from ``starts - 1`` random assignments; the best total wins."""
@@ -206,25 +221,35 @@ def view_elevations(sin_el: np.ndarray) -> np.ndarray:
     return np.arcsin(np.clip(s, -1.0, 1.0))
 
 
-def rotation_hypotheses(azimuth_bins: np.ndarray, elevation_0: float, elevation_k: float, bins: int = 24,
-                        azimuth_offsets_deg: tuple[float, ...] = (-5.0, 0.0, 5.0),
-                        elevation_offsets_deg: tuple[float, ...] = (-10.0, 0.0, 10.0)) -> list[np.ndarray]:
+def rotation_hypotheses(
+    azimuth_bins: np.ndarray,
+    elevation_0: float,
+    elevation_k: float,
+    bins: int = 24,
+    azimuth_offsets_deg: tuple[float, ...] = (-5.0, 0.0, 5.0),
+    elevation_offsets_deg: tuple[float, ...] = (-10.0, 0.0, 10.0),
+) -> list[np.ndarray]:
     """cam0_from_cam_k rotations [3, 3] of orbit views (look-at, zero roll) whose azimuth difference is one of
     ``azimuth_bins`` (+ the offsets) and whose elevations are the given ones (+ the offsets, each view)."""
     out = []
     for b in azimuth_bins:
         for daz in np.radians(b * 360.0 / bins + np.asarray(azimuth_offsets_deg)):
             for d0 in np.radians(elevation_offsets_deg):
-                world_from_cam0 = frames.look_at_world_from_cam_cv(frames.orbit_eye_world(1.0, elevation_0 + d0, 0.0), np.zeros(3))
+                world_from_cam0 = frames.look_at_world_from_cam_cv(
+                    frames.orbit_eye_world(1.0, elevation_0 + d0, 0.0), np.zeros(3)
+                )
                 cam0_from_world = frames.invert_rigid(world_from_cam0)
                 for dk in np.radians(elevation_offsets_deg):
-                    world_from_cam = frames.look_at_world_from_cam_cv(frames.orbit_eye_world(1.0, elevation_k + dk, daz), np.zeros(3))
+                    world_from_cam = frames.look_at_world_from_cam_cv(
+                        frames.orbit_eye_world(1.0, elevation_k + dk, daz), np.zeros(3)
+                    )
                     out.append((cam0_from_world @ world_from_cam)[:3, :3])
     return out
 
 
-def view_hypotheses(logp: np.ndarray, sin_el: np.ndarray, top_bins: int = 2,
-                    rng: np.random.Generator | None = None) -> list[list[np.ndarray]]:
+def view_hypotheses(
+    logp: np.ndarray, sin_el: np.ndarray, top_bins: int = 2, rng: np.random.Generator | None = None
+) -> list[list[np.ndarray]]:
     """Per view k >= 1: the rotations of its ``top_bins`` best bins given the synchronized others (index 0:
     an empty list)."""
     a = synchronize(logp, rng)

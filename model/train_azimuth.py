@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from polysense.core import dataset_format, frames
 from polysense.model.relative_azimuth import (
     AzimuthConfig,
@@ -96,6 +97,7 @@ def load_views(roots, source_px: int, max_views: int = 8, only_train: bool = Tru
     """Read the views of every object folder (``cameras.json``) under ``roots``; unreadable objects are skipped
     with a message naming them."""
     from PIL import Image
+
     from polysense.model.training.data import DataConfig, split_of
 
     imgs, boxes, az, el, obj, fam = [], [], [], [], [], []
@@ -116,7 +118,9 @@ def load_views(roots, source_px: int, max_views: int = 8, only_train: bool = Tru
                     with Image.open(d / f["rgb"]) as im:
                         im = im.convert("RGBA")
                         if im.size != (source_px, source_px):
-                            im = im.resize((source_px, source_px), Image.BILINEAR if im.size[0] < source_px else Image.BOX)
+                            im = im.resize(
+                                (source_px, source_px), Image.BILINEAR if im.size[0] < source_px else Image.BOX
+                            )
                         a = np.asarray(im, np.uint8)
                     e_az, e_el, _ = frames.orbit_angles_from_eye_world(np.asarray(c.world_from_cam)[:3, 3])
                     views.append((a, e_az, e_el))
@@ -144,7 +148,7 @@ def soft_labels(daz: np.ndarray, bins: int) -> np.ndarray:
     centre = np.mod(daz, 2 * np.pi) / (2 * np.pi) * bins
     dist = np.abs(np.arange(bins)[None] - centre[:, None])
     dist = np.minimum(dist, bins - dist)
-    soft = np.exp(-0.5 * dist ** 2)
+    soft = np.exp(-0.5 * dist**2)
     return soft / soft.sum(1, keepdims=True)
 
 
@@ -196,7 +200,7 @@ def validate(model: AzimuthPairNet, data: PairData, pairs: np.ndarray, cfg: Trai
     dist, el_err = [], []
     with torch.inference_mode():
         for s in range(0, len(pairs), 256):
-            x, _, sin_el, daz = make_batch(data, pairs[s:s + 256], cfg, None)
+            x, _, sin_el, daz = make_batch(data, pairs[s : s + 256], cfg, None)
             logp, pe = symmetric_log_probs(model, x)
             true_bin = np.round(daz / (2 * np.pi) * bins).astype(int) % bins
             d = np.abs(logp.argmax(1).numpy() - true_bin)
@@ -205,9 +209,13 @@ def validate(model: AzimuthPairNet, data: PairData, pairs: np.ndarray, cfg: Trai
     model.train(was)
     d = np.concatenate(dist)
     fam = data.family[pairs[:, 0]]
-    return {"pairs": int(len(pairs)), "top1": float(np.mean(d == 0)), "within1": float(np.mean(d <= 1)),
-            "elevation_err_deg": float(np.concatenate(el_err).mean()),
-            "within1_by_family": {str(f): float(np.mean(d[fam == f] <= 1)) for f in np.unique(fam)}}
+    return {
+        "pairs": int(len(pairs)),
+        "top1": float(np.mean(d == 0)),
+        "within1": float(np.mean(d <= 1)),
+        "elevation_err_deg": float(np.concatenate(el_err).mean()),
+        "within1_by_family": {str(f): float(np.mean(d[fam == f] <= 1)) for f in np.unique(fam)},
+    }
 
 
 def train_azimuth(cfg: TrainAzimuthConfig) -> dict:
@@ -224,8 +232,11 @@ def train_azimuth(cfg: TrainAzimuthConfig) -> dict:
     if cfg.val_root is not None:
         val = load_views([cfg.val_root], cfg.model.source_px, cfg.max_views, False, cfg.max_objects)
         val_pairs = val.pairs(cfg.val_views)
-    print(f"train-azimuth: {len(np.unique(data.obj))} objects, {len(data.images)} views, {len(pairs)} pairs"
-          + (f"; validation {len(val_pairs)} pairs" if val is not None else "") + f"; loaded in {time.perf_counter() - t0:.0f} s")
+    print(
+        f"train-azimuth: {len(np.unique(data.obj))} objects, {len(data.images)} views, {len(pairs)} pairs"
+        + (f"; validation {len(val_pairs)} pairs" if val is not None else "")
+        + f"; loaded in {time.perf_counter() - t0:.0f} s"
+    )
     model = AzimuthPairNet(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
     per_epoch = len(pairs) // cfg.batch_size
@@ -238,24 +249,37 @@ def train_azimuth(cfg: TrainAzimuthConfig) -> dict:
         total, t_ep = 0.0, time.perf_counter()
         bar = tqdm(range(per_epoch), desc=f"epoch {ep + 1}/{cfg.epochs}", unit="batch", mininterval=5)
         for s in bar:
-            x, soft, sin_el, _ = make_batch(data, pairs[perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]], cfg, rng)
+            x, soft, sin_el, _ = make_batch(data, pairs[perm[s * cfg.batch_size : (s + 1) * cfg.batch_size]], cfg, rng)
             loss = loss_fn(model, x, soft, sin_el)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
             total += loss.item()
-            bar.set_postfix(loss=f"{total / (s + 1):.3f}", pairs_s=f"{(s + 1) * cfg.batch_size / (time.perf_counter() - t_ep):.0f}")
+            bar.set_postfix(
+                loss=f"{total / (s + 1):.3f}", pairs_s=f"{(s + 1) * cfg.batch_size / (time.perf_counter() - t_ep):.0f}"
+            )
         row = {"epoch": ep + 1, "loss": total / per_epoch, "epoch_s": time.perf_counter() - t_ep}
         if val is not None:
             row["val"] = validate(model, val, val_pairs, cfg)
         history.append(row)
-        print("train-azimuth: " + json.dumps({k: v for k, v in row.items() if k != "val"} | (
-            {k: v for k, v in row["val"].items() if k != "within1_by_family"} if "val" in row else {})))
-        summary = {"objects": int(len(np.unique(data.obj))), "views": int(len(data.images)), "pairs": int(len(pairs)),
-                   "data_roots": [str(r) for r in cfg.data_roots], "val_root": None if cfg.val_root is None else str(cfg.val_root),
-                   "train_s": time.perf_counter() - t0, "history": history,
-                   "train_config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
+        print(
+            "train-azimuth: "
+            + json.dumps(
+                {k: v for k, v in row.items() if k != "val"}
+                | ({k: v for k, v in row["val"].items() if k != "within1_by_family"} if "val" in row else {})
+            )
+        )
+        summary = {
+            "objects": int(len(np.unique(data.obj))),
+            "views": int(len(data.images)),
+            "pairs": int(len(pairs)),
+            "data_roots": [str(r) for r in cfg.data_roots],
+            "val_root": None if cfg.val_root is None else str(cfg.val_root),
+            "train_s": time.perf_counter() - t0,
+            "history": history,
+            "train_config": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+        }
         save_azimuth_model(cfg.out, model, summary)
     return summary
 

@@ -6,12 +6,20 @@ grey, the crop box from the background difference). Prints, per number of views,
 within one bin (15 deg) of the true azimuth difference to view 0: direct, synchronized, and among each view's
 ``top_bins`` (2) best synchronized bins (what the registration searches), with the elevation error.
 Usage: CLASSIFIER.safetensors [DATASET (data/eval)]"""
-import sys, warnings; warnings.filterwarnings("ignore")
+
+import sys
+import warnings
+
+warnings.filterwarnings("ignore")
 from pathlib import Path
-import numpy as np, torch
+
+import numpy as np
+import torch
+
 from polysense.core import dataset_format, frames
 from polysense.model import relative_azimuth as ra
 from polysense.model.reconstruction.reconstruct import prepare_view
+
 torch.set_num_threads(2)
 
 
@@ -34,13 +42,20 @@ def main():
             el = ra.view_elevations(sin_el)
             el_err += list(np.degrees(np.abs(el - ang[:, 1])))
             for j in range(1, nv):
+
                 def ok(est):
-                    dd = abs(int(est) - true[j]); return min(dd, bins - dd) <= 1
-                direct.append(ok(np.argmax(logp[0, j]))); synced.append(ok(a[j]))
+                    dd = abs(int(est) - true[j])
+                    return min(dd, bins - dd) <= 1
+
+                direct.append(ok(np.argmax(logp[0, j])))
+                synced.append(ok(a[j]))
                 top2.append(any(ok(b) for b in np.argsort(-ra.conditional_scores(logp, a, j), kind="stable")[:2]))
-        print(f"{nv} views ({len(direct)} views i >= 1): within one bin direct {np.mean(direct):.3f}, "
-              f"synchronized {np.mean(synced):.3f}, in the top 2 synchronized bins {np.mean(top2):.3f}; "
-              f"elevation error {np.mean(el_err):.1f} deg", flush=True)
+        print(
+            f"{nv} views ({len(direct)} views i >= 1): within one bin direct {np.mean(direct):.3f}, "
+            f"synchronized {np.mean(synced):.3f}, in the top 2 synchronized bins {np.mean(top2):.3f}; "
+            f"elevation error {np.mean(el_err):.1f} deg",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

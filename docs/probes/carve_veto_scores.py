@@ -22,12 +22,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import dataset_format, frames
 from polysense.model.evaluation import metrics as M
-from polysense.model.training.data import DataConfig, load_object
 from polysense.model.evaluation.evaluate import _gt_mesh, held_out_objects, view_order
 from polysense.model.reconstruction.reconstruct import Reconstructor, model_intrinsics
 from polysense.model.reconstruction.silhouette import dilate_masks, inside_silhouette
+from polysense.model.training.data import DataConfig, load_object
 
 
 def auc(score: np.ndarray, good: np.ndarray) -> float:
@@ -44,8 +45,13 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--out", default=None, help="write the per-view rows as JSON")
     args = ap.parse_args()
-    rec = Reconstructor(None, reference="first", azimuth_checkpoint=args.azimuth_checkpoint, carve_estimated_poses=True,
-                        consistency_footprints=0.0)
+    rec = Reconstructor(
+        None,
+        reference="first",
+        azimuth_checkpoint=args.azimuth_checkpoint,
+        carve_estimated_poses=True,
+        consistency_footprints=0.0,
+    )
     rows = []
     for d in held_out_objects(Path(args.dataset), "all"):
         meta = json.loads((d / "meta.json").read_text())
@@ -73,10 +79,24 @@ def main() -> None:
             g_own = frames.depth_z_to_points_cam_cv(np.where(gfg, obj.depth_z[vi], 0.0), obj.K_px[vi])[gfg]
             err = float(np.median(M.nearest_distances(frames.transform_points(T[k], g_own), gt_cam0)[0]))
             info = rec.alignment_info[k]
-            rows.append({"uid": obj.uid, "family": meta.get("family"), "view": k, "keep0": keep0, "keepi": keepi,
-                         "sil_cost": info.get("silhouette_cost"), "residual": info.get("residual"), "err": err})
-        print(obj.uid, meta.get("family"), " ".join(f"{r['keep0']:.2f}/{r['err']:.3f}" for r in rows[-len(ids) + 1:]),
-              flush=True)
+            rows.append(
+                {
+                    "uid": obj.uid,
+                    "family": meta.get("family"),
+                    "view": k,
+                    "keep0": keep0,
+                    "keepi": keepi,
+                    "sil_cost": info.get("silhouette_cost"),
+                    "residual": info.get("residual"),
+                    "err": err,
+                }
+            )
+        print(
+            obj.uid,
+            meta.get("family"),
+            " ".join(f"{r['keep0']:.2f}/{r['err']:.3f}" for r in rows[-len(ids) + 1 :]),
+            flush=True,
+        )
     err = np.array([r["err"] for r in rows])
     good = err < 0.03
     print(f"views {len(rows)}, good (< 0.03) {good.mean():.3f}, < 0.05 {(err < 0.05).mean():.3f}")
@@ -86,8 +106,10 @@ def main() -> None:
     k0 = np.array([r["keep0"] for r in rows])
     for t in (0.9, 0.95, 0.98, 0.99, 1.0):
         sel = k0 >= t
-        print(f"keep0 >= {t}: {sel.mean():.3f} of views, of them good {good[sel].mean() if sel.any() else float('nan'):.3f}, "
-              f"< 0.05 {(err[sel] < 0.05).mean() if sel.any() else float('nan'):.3f}")
+        print(
+            f"keep0 >= {t}: {sel.mean():.3f} of views, of them good {good[sel].mean() if sel.any() else float('nan'):.3f}, "
+            f"< 0.05 {(err[sel] < 0.05).mean() if sel.any() else float('nan'):.3f}"
+        )
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))
 

@@ -38,7 +38,11 @@ def main() -> None:
             for r in json.load(open(p))["records"]:
                 fam.setdefault(r["family"], {}).setdefault(r["views"], []).append(r["merged"]["fscore@0.05"])
             for f in sorted(fam):
-                print(f"  {f:10s} " + " / ".join(f"{np.mean(fam[f][v]):.3f}" for v in (1, 2, 4, 8)) + f"  ({len(fam[f][1])} objects)")
+                print(
+                    f"  {f:10s} "
+                    + " / ".join(f"{np.mean(fam[f][v]):.3f}" for v in (1, 2, 4, 8))
+                    + f"  ({len(fam[f][1])} objects)"
+                )
         return
     runs = [per_object(p) for p in paths]
     if pool:  # one sample: keys (file, uid), since uids repeat across splits
@@ -49,8 +53,10 @@ def main() -> None:
     print("  mean at 1 / 2 / 4 / 8 views: " + " / ".join(f"{means[v]:.3f}" for v in (1, 2, 4, 8)))
     for lo, hi in ((1, 2), (2, 4), (4, 8), (1, 8)):
         d = np.array([a[u][hi] - a[u][lo] for u in a])
-        print(f"  {lo} -> {hi} views: mean {d.mean():+.4f}, per-object std {d.std():.3f}, standard error "
-              f"{d.std() / np.sqrt(len(d)):.4f}, {int((d > 0).sum())} of {len(d)} objects gain")
+        print(
+            f"  {lo} -> {hi} views: mean {d.mean():+.4f}, per-object std {d.std():.3f}, standard error "
+            f"{d.std() / np.sqrt(len(d)):.4f}, {int((d > 0).sum())} of {len(d)} objects gain"
+        )
     if len(runs) > 1:
         b = runs[1]
         for v in (2, 4, 8):

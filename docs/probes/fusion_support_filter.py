@@ -3,12 +3,15 @@ when it lies within 1 footprint of a Gaussian of any *other* view (view 0 above 
 included), so surface that two registered views agree on survives even where view 0 and the queries have
 nothing. Runs `polysense eval` with it; arguments are eval's
 (fourth session: --dataset data/eval --split all --out out/probe_support)."""
+
 import sys
 
 import numpy as np
-import polysense.model.reconstruction.merge as M
 import torch
 from scipy.spatial import cKDTree
+
+import polysense.model.reconstruction.merge as M
+
 
 def support_filter(g, footprints=1.0, ref_min_opacity=0.1, k=16):
     if footprints <= 0 or len(g) == 0:
@@ -29,6 +32,8 @@ def support_filter(g, footprints=1.0, ref_min_opacity=0.1, k=16):
     keep[cand] = other.any(1)
     return g.index(torch.from_numpy(keep))
 
+
 M.consistency_filter = support_filter
 from polysense.model.evaluation import evaluate
+
 raise SystemExit(evaluate.cli_main(sys.argv[1:]))

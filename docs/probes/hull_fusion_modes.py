@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from polysense.core import dataset_format, frames
 from polysense.model.evaluation import metrics as M
 from polysense.model.evaluation.evaluate import _gt_mesh, view_order
@@ -85,8 +86,9 @@ def main() -> None:
             c0w = frames.invert_rigid(obj.world_from_cam[ids[0]])
             given = np.stack([c0w @ obj.world_from_cam[i] for i in ids])
             fg0 = np.isfinite(obj.depth_z[ids[0]])
-            gt_corr = frames.depth_z_to_points_world(np.where(fg0, obj.depth_z[ids[0]], 0.0), obj.K_px[ids[0]],
-                                                     obj.world_from_cam[ids[0]])[fg0]
+            gt_corr = frames.depth_z_to_points_world(
+                np.where(fg0, obj.depth_z[ids[0]], 0.0), obj.K_px[ids[0]], obj.world_from_cam[ids[0]]
+            )[fg0]
             for name, mode in modes.items():
                 rec.hull_fusion = None if mode is None else hull_fusion.HullFusionConfig(mode=mode)
                 result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given)
@@ -100,8 +102,12 @@ def main() -> None:
                 f = M.chamfer_fscore(hull, gt_pts, size)
                 rows["hull-gt (pixel rays)"][n].append({"strict": (f["fscore@0.05"], f["fscore@0.02"])})
         print(obj_dir.name, flush=True)
-    lines = ["| fusion (known poses) | " + " | ".join(f"{n} views strict F@.05 / F@.02 (ICP F@.05)" for n in args.views) + " |",
-             "|---|" + "---|" * len(args.views)]
+    lines = [
+        "| fusion (known poses) | "
+        + " | ".join(f"{n} views strict F@.05 / F@.02 (ICP F@.05)" for n in args.views)
+        + " |",
+        "|---|" + "---|" * len(args.views),
+    ]
     for name, per_n in rows.items():
         cells = []
         for n in args.views:

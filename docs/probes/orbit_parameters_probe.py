@@ -1,18 +1,33 @@
 """Probe: can the frozen trunk tell each view's elevation and camera distance? Ridge regression on the camera
 token, the mean patch token and a few geometry statistics of single-view runs on data/train; MAE on data/eval
 against predicting the training mean. Usage: CK."""
-import sys, warnings; warnings.filterwarnings("ignore")
+
+import sys
+import warnings
+
+warnings.filterwarnings("ignore")
 from pathlib import Path
-import numpy as np, torch
+
+import numpy as np
+import torch
+
 from polysense.core import dataset_format
 from polysense.model import checkpoint as C
 from polysense.model.evaluation import evaluate as E
 from polysense.model.training.data import DataConfig, load_object
+
 torch.set_num_threads(2)
 model, cfg = C.load_model(sys.argv[1], "cpu")
 feats = {}
-def hook(mod, inp, out): feats["tok"] = out
+
+
+def hook(mod, inp, out):
+    feats["tok"] = out
+
+
 model.norm.register_forward_hook(hook)
+
+
 def extract(root, nmax):
     X, Y = [], []
     for d in E.held_out_objects(Path(root), "all", nmax):
@@ -35,14 +50,30 @@ def extract(root, nmax):
         r = np.linalg.norm(t, axis=1)
         Y.append(np.stack([np.arcsin(t[:, 2] / r), r], 1))
     return np.concatenate(X), np.concatenate(Y)
+
+
 Xtr, Ytr = extract("data/train", 450)
 Xev, Yev = extract("data/eval", 27)
-print(Xtr.shape, Xev.shape, "elev range", np.degrees(Ytr[:, 0].min()), np.degrees(Ytr[:, 0].max()), "r", Ytr[:, 1].min(), Ytr[:, 1].max())
+print(
+    Xtr.shape,
+    Xev.shape,
+    "elev range",
+    np.degrees(Ytr[:, 0].min()),
+    np.degrees(Ytr[:, 0].max()),
+    "r",
+    Ytr[:, 1].min(),
+    Ytr[:, 1].max(),
+)
 mu, sd = Xtr.mean(0), Xtr.std(0) + 1e-6
-A = np.c_[(Xtr - mu) / sd, np.ones(len(Xtr))]; B = np.c_[(Xev - mu) / sd, np.ones(len(Xev))]
+A = np.c_[(Xtr - mu) / sd, np.ones(len(Xtr))]
+B = np.c_[(Xev - mu) / sd, np.ones(len(Xev))]
 for lam in (1.0, 10.0, 100.0):
     W = np.linalg.solve(A.T @ A + lam * np.eye(A.shape[1]), A.T @ Ytr)
     P = B @ W
-    print(lam, "elev MAE deg %.2f (const %.2f)" % (np.degrees(np.abs(P[:, 0] - Yev[:, 0]).mean()), np.degrees(np.abs(Yev[:, 0] - Ytr[:, 0].mean()).mean())),
-          "r MAE %.3f (const %.3f)" % (np.abs(P[:, 1] - Yev[:, 1]).mean(), np.abs(Yev[:, 1] - Ytr[:, 1].mean()).mean()))
+    print(
+        lam,
+        "elev MAE deg %.2f (const %.2f)"
+        % (np.degrees(np.abs(P[:, 0] - Yev[:, 0]).mean()), np.degrees(np.abs(Yev[:, 0] - Ytr[:, 0].mean()).mean())),
+        "r MAE %.3f (const %.3f)" % (np.abs(P[:, 1] - Yev[:, 1]).mean(), np.abs(Yev[:, 1] - Ytr[:, 1].mean()).mean()),
+    )
 np.savez("/tmp/orbit_parameters_features.npz", Xtr=Xtr, Ytr=Ytr, Xev=Xev, Yev=Yev)

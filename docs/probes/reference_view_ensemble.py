@@ -15,12 +15,25 @@ import dataclasses
 from pathlib import Path
 
 import torch
+
 from polysense.model.evaluation.evaluate import EvalConfig, run_eval
 from polysense.model.network import ReconOutput, pixel_gaussian_set
 from polysense.model.reconstruction.reconstruct import Reconstructor
 
-PER_VIEW = ("points_own", "normals_own", "pixel_quats_own_wxyz", "points_cam0", "confidence", "normals_cam0", "fg_logit",
-            "pixel_scales", "pixel_quats_wxyz", "pixel_opacity", "pixel_rgb", "focal_frac")
+PER_VIEW = (
+    "points_own",
+    "normals_own",
+    "pixel_quats_own_wxyz",
+    "points_cam0",
+    "confidence",
+    "normals_cam0",
+    "fg_logit",
+    "pixel_scales",
+    "pixel_quats_wxyz",
+    "pixel_opacity",
+    "pixel_rgb",
+    "focal_frac",
+)
 QUERY = ("query_means", "query_scales", "query_quats_wxyz", "query_opacity", "query_rgb")
 
 
@@ -63,8 +76,10 @@ class EnsembleReconstructor(Reconstructor):
         pairs = torch.stack([torch.stack([x[0], x[i]]) for i in range(1, v)])
         with torch.inference_mode():
             out = self.model(pairs)
-        outs = [ReconOutput(**{fl.name: getattr(out, fl.name)[b:b + 1] for fl in dataclasses.fields(out)})
-                for b in range(v - 1)]
+        outs = [
+            ReconOutput(**{fl.name: getattr(out, fl.name)[b : b + 1] for fl in dataclasses.fields(out)})
+            for b in range(v - 1)
+        ]
         if self.joint:
             outs.append(res.output)
         ens = ensemble_view0(outs, self.queries)
@@ -84,12 +99,19 @@ def main() -> None:
     ap.add_argument("--joint", action="store_true", help="the joint all-view pass joins the ensemble")
     ap.add_argument("--max-objects", type=int, default=0)
     args = ap.parse_args()
-    cfg = EvalConfig(dataset=Path(args.dataset), out=Path(args.out), split="all", max_objects=args.max_objects, reference="first")
+    cfg = EvalConfig(
+        dataset=Path(args.dataset), out=Path(args.out), split="all", max_objects=args.max_objects, reference="first"
+    )
     rec = EnsembleReconstructor(None, queries=args.queries, joint=args.joint, reference="first")
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():
-        print(k, " ".join(f"{m}={row[m]:.3f}" for m in ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05",
-                                                        "count_merged")))
+        print(
+            k,
+            " ".join(
+                f"{m}={row[m]:.3f}"
+                for m in ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05", "count_merged")
+            ),
+        )
 
 
 if __name__ == "__main__":

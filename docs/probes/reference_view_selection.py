@@ -21,11 +21,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import spearmanr
+
 from polysense.core import dataset_format
 from polysense.model.evaluation import evaluate as E
 from polysense.model.reconstruction import reference_view as rv
 from polysense.model.reconstruction.reconstruct import Reconstructor, prepare_view
-from scipy.stats import spearmanr
 
 
 class _KeepLast(Reconstructor):
@@ -37,7 +38,13 @@ class _KeepLast(Reconstructor):
 VARIANTS = {  # ReferenceConfig settings compared (the first is the default)
     "default": rv.ReferenceConfig(),
     "3 elevations, 24 azimuths, 256 points, 3 x 10 ICP steps": rv.ReferenceConfig(
-        elevations_deg=(-5.0, 15.0, 35.0), azimuth_steps=24, refine_top=3, icp_iters=10, max_points=256, coarse_points=64),
+        elevations_deg=(-5.0, 15.0, 35.0),
+        azimuth_steps=24,
+        refine_top=3,
+        icp_iters=10,
+        max_points=256,
+        coarse_points=64,
+    ),
     "96 points": rv.ReferenceConfig(max_points=96),
 }
 
@@ -84,7 +91,9 @@ def main() -> None:
                     seconds[name] += time.perf_counter() - t0
                     row["info"][f"{name}|{n}"] = chooser.reference_info
             rows.append(row)
-            print(d.name, np.round(f05, 3), [row["info"][f"default|{n}"]["reference_view"] for n in (2, 4, 8)], flush=True)
+            print(
+                d.name, np.round(f05, 3), [row["info"][f"default|{n}"]["reference_view"] for n in (2, 4, 8)], flush=True
+            )
     finally:
         E.view_order = order_of
     F = np.array([r["f05"] for r in rows])
@@ -92,15 +101,24 @@ def main() -> None:
     fg = np.array([i["foreground_px"] for i in info8])
     mirror = np.array([[np.inf if x is None else x for x in i["mirror_distance"]] for i in info8])
     idx = np.arange(len(rows))
-    rho = {name: np.nanmean([spearmanr(x[i], F[i])[0] for i in idx]) for name, x in (("foreground px", fg), ("mirror distance", mirror))}
-    print(f"\n{len(rows)} objects; within-object std of the 8 single-view F@0.05: {F.std(1).mean():.3f}; "
-          "within-object Spearman correlation with F@0.05: " + ", ".join(f"{k} {v:+.2f}" for k, v in rho.items()))
-    print("| N | view 0 | best of N | worst of N | largest foreground | lowest mirror distance | shape consensus only | "
-          "self-consistency (the rule) |\n|---|---|---|---|---|---|---|---|")
+    rho = {
+        name: np.nanmean([spearmanr(x[i], F[i])[0] for i in idx])
+        for name, x in (("foreground px", fg), ("mirror distance", mirror))
+    }
+    print(
+        f"\n{len(rows)} objects; within-object std of the 8 single-view F@0.05: {F.std(1).mean():.3f}; "
+        "within-object Spearman correlation with F@0.05: " + ", ".join(f"{k} {v:+.2f}" for k, v in rho.items())
+    )
+    print(
+        "| N | view 0 | best of N | worst of N | largest foreground | lowest mirror distance | shape consensus only | "
+        "self-consistency (the rule) |\n|---|---|---|---|---|---|---|---|"
+    )
     for n in (1, 2, 4, 8):
         cells = [F[:, 0].mean(), F[:, :n].max(1).mean(), F[:, :n].min(1).mean(), F[idx, fg[:, :n].argmax(1)].mean()]
         for rule in ("mirror only", "consensus only", "rule"):
-            cells.append(F[:, 0].mean() if n == 1 else F[idx, [_rule_pick(r["info"][f"default|{n}"], rule) for r in rows]].mean())
+            cells.append(
+                F[:, 0].mean() if n == 1 else F[idx, [_rule_pick(r["info"][f"default|{n}"], rule) for r in rows]].mean()
+            )
         print(f"| {n} | " + " | ".join(f"{c:.3f}" for c in cells) + " |")
     print("\n| ReferenceConfig | rule at 2 / 4 / 8 views | ms per choice (2 + 4 + 8 views) |\n|---|---|---|")
     for name in VARIANTS:

@@ -4,15 +4,24 @@ what view 0 sees), and the same for view 0's points seen from view i. Score = re
 W x the mean violation fraction; tolerance TOL x depth. Prints the share of views within 0.03 / 0.05 of the
 true pose (symmetry-blind) and F@0.05 per view count (consistency filter, the default fusion).
 Usage: CK W TOL [N_OBJECTS]"""
-import sys, warnings; warnings.filterwarnings("ignore")
+
+import sys
+import warnings
+
+warnings.filterwarnings("ignore")
 from pathlib import Path
-import numpy as np, torch
+
+import numpy as np
+import torch
 from scipy.spatial import cKDTree
+
 from polysense.core import frames
 from polysense.model.evaluation import evaluate as E
-from polysense.model.reconstruction import reconstruct as R, view_alignment as va
+from polysense.model.reconstruction import reconstruct as R
+from polysense.model.reconstruction import view_alignment as va
 from polysense.model.reconstruction.silhouette import project_to_pixels
 from polysense.model.training.data import DataConfig, load_object
+
 torch.set_num_threads(2)
 ck, w_fs, tol = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 nobj = int(sys.argv[4]) if len(sys.argv) > 4 else 27
@@ -34,8 +43,10 @@ def sil_fs(T, src, ref, K_i, K_0, fg_i, fg_0):
     base = orig_sil(T, src, ref, K_i, K_0, fg_i, fg_0)
     if "depth_i" not in CUR:
         return base
-    fs = 0.5 * (violation(frames.transform_points(T, src), np.eye(4), K_0, CUR["depth_0"], CUR["fg_0"])
-                + violation(ref, T, K_i, CUR["depth_i"], CUR["fg_i"]))
+    fs = 0.5 * (
+        violation(frames.transform_points(T, src), np.eye(4), K_0, CUR["depth_0"], CUR["fg_0"])
+        + violation(ref, T, K_i, CUR["depth_i"], CUR["fg_i"])
+    )
     return base + w_fs * fs
 
 
@@ -90,7 +101,8 @@ def realign(out, cfg=None):
     surf0 = cKDTree(frames.transform_points(c0w, obj.surface_world))
     T = out2.cam0_from_cam[0].double().numpy()
     for k in range(1, len(ids)):
-        dz = obj.depth_z[ids[k]]; fg = np.isfinite(dz)
+        dz = obj.depth_z[ids[k]]
+        fg = np.isfinite(dz)
         if fg.sum() >= 3:
             pts = frames.depth_z_to_points_cam_cv(np.where(fg, dz, 0), obj.K_px[ids[k]])[fg]
             regs.append(float(np.median(surf0.query(frames.transform_points(T[k], pts))[0])))
@@ -102,7 +114,10 @@ recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", nobj):
     recs += E.evaluate_object(rec, d, (1, 2, 4, 8), E.EvalConfig(dataset=Path("data/eval"), reference="first"))
 for n in (1, 2, 4, 8):
-    print(n, "F@0.05 %.4f" % np.mean([r["merged"]["fscore@0.05"] for r in recs if r["views"] == n]),
-          "count %.0f" % np.mean([r["count_merged"] for r in recs if r["views"] == n]))
+    print(
+        n,
+        "F@0.05 %.4f" % np.mean([r["merged"]["fscore@0.05"] for r in recs if r["views"] == n]),
+        "count %.0f" % np.mean([r["count_merged"] for r in recs if r["views"] == n]),
+    )
 a = np.array(regs)
 print("views", len(a), "reg<0.03 %.3f <0.05 %.3f median %.3f" % ((a < 0.03).mean(), (a < 0.05).mean(), np.median(a)))

@@ -2,31 +2,53 @@
 small), to see whether trust alone can make views pay off; also dumps per-view features for a trust test.
 Usage: CK THRESHOLD N_OBJECTS MODE FUSION SIL_WEIGHT; MODE oracle (trust = true error < THRESHOLD) or stats
 (the reconstructor's own trust); FUSION filter (consistency filter), carve (silhouette carving) or none."""
-import sys, json, warnings; warnings.filterwarnings("ignore")
+
+import json
+import sys
+import warnings
+
+warnings.filterwarnings("ignore")
 from pathlib import Path
-import numpy as np, torch
+
+import numpy as np
+import torch
 from scipy.spatial import cKDTree
+
 from polysense.core import frames
 from polysense.model.evaluation import evaluate as E
 from polysense.model.reconstruction import reconstruct as R
 from polysense.model.training.data import DataConfig, load_object
+
 torch.set_num_threads(2)
 ck, thr, nobj = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 mode = sys.argv[4] if len(sys.argv) > 4 else "oracle"
 fusion = sys.argv[5] if len(sys.argv) > 5 else "filter"
 from polysense.model.reconstruction.view_alignment import AlignConfig
+
 sw = float(sys.argv[6]) if len(sys.argv) > 6 else 1.0
-rec = R.Reconstructor(ck, align_config=AlignConfig(silhouette_weight=sw), consistency_footprints=0.0 if fusion != "filter" else 2.0, carve_estimated_poses=fusion == "carve", reference="first")
+rec = R.Reconstructor(
+    ck,
+    align_config=AlignConfig(silhouette_weight=sw),
+    consistency_footprints=0.0 if fusion != "filter" else 2.0,
+    carve_estimated_poses=fusion == "carve",
+    reference="first",
+)
 cur = {}
 orig_rec = rec.reconstruct
+
+
 def wrapped(paths, cam0_from_cam=None, progress=None):
     d = Path(paths[0]).parent.parent
     cur["obj"] = load_object(d, DataConfig(image_size=64))
     cur["ids"] = [int(Path(p).stem) for p in paths]
     return orig_rec(paths, cam0_from_cam=cam0_from_cam)
+
+
 rec.reconstruct = wrapped
 orig_align = R._realign_views
 rows = []
+
+
 def realign(out, cfg=None):
     out2, info = orig_align(out, cfg)
     obj, ids = cur["obj"], cur["ids"]
@@ -34,15 +56,26 @@ def realign(out, cfg=None):
     surf0 = cKDTree(frames.transform_points(c0w, obj.surface_world))
     T = out2.cam0_from_cam[0].double().numpy()
     for k in range(1, len(ids)):
-        dz = obj.depth_z[ids[k]]; fg = np.isfinite(dz)
-        if fg.sum() < 3: continue
+        dz = obj.depth_z[ids[k]]
+        fg = np.isfinite(dz)
+        if fg.sum() < 3:
+            continue
         pts = frames.depth_z_to_points_cam_cv(np.where(fg, dz, 0), obj.K_px[ids[k]])[fg]
         reg = float(np.median(surf0.query(frames.transform_points(T[k], pts))[0]))
         info[k]["true_reg"] = reg
-        rows.append({"n": len(ids), "family": obj.family, "reg": reg, **{kk: vv for kk, vv in info[k].items() if isinstance(vv, (int, float, bool, str))}})
+        rows.append(
+            {
+                "n": len(ids),
+                "family": obj.family,
+                "reg": reg,
+                **{kk: vv for kk, vv in info[k].items() if isinstance(vv, (int, float, bool, str))},
+            }
+        )
         if mode == "oracle":
             info[k]["trusted"] = reg < thr
     return out2, info
+
+
 R._realign_views = realign
 cfg = E.EvalConfig(dataset=Path("data/eval"), reference="first")
 recs = []

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from polysense.model.evaluation.evaluate import EvalConfig, run_eval
 from polysense.model.reconstruction.reconstruct import _MIN_CARVE_PIXELS, Reconstructor, model_intrinsics
 from polysense.model.reconstruction.silhouette import dilate_masks, inside_silhouette
@@ -54,18 +55,33 @@ def main() -> None:
     ap.add_argument("--oracle-poses", action="store_true")
     ap.add_argument("--consistency-footprints", type=float, default=0.0)
     args = ap.parse_args()
-    cfg = EvalConfig(dataset=Path(args.dataset), out=Path(args.out), split="all", oracle_poses=args.oracle_poses, reference="first")
-    rec = RobustCarveReconstructor(None, reference="first", fraction=args.fraction, azimuth_checkpoint=args.azimuth_checkpoint,
-                                   carve_estimated_poses=True, consistency_footprints=args.consistency_footprints)
+    cfg = EvalConfig(
+        dataset=Path(args.dataset), out=Path(args.out), split="all", oracle_poses=args.oracle_poses, reference="first"
+    )
+    rec = RobustCarveReconstructor(
+        None,
+        reference="first",
+        fraction=args.fraction,
+        azimuth_checkpoint=args.azimuth_checkpoint,
+        carve_estimated_poses=True,
+        consistency_footprints=args.consistency_footprints,
+    )
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():
         rs = [r for r in s["records"] if str(r["views"]) == k]
-        extra = {"precision@0.05": np.mean([r["merged"]["precision@0.05"] for r in rs]),
-                 "recall@0.05": np.mean([r["merged"]["recall@0.05"] for r in rs]),
-                 "alignment_scale": np.mean([r["alignment_scale"] for r in rs])}
-        print(k, " ".join(f"{m}={row[m] if row[m] is None else round(row[m], 3)}" for m in
-                          ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05", "count_merged", "reg_err")),
-              " ".join(f"{m}={v:.3f}" for m, v in extra.items()))
+        extra = {
+            "precision@0.05": np.mean([r["merged"]["precision@0.05"] for r in rs]),
+            "recall@0.05": np.mean([r["merged"]["recall@0.05"] for r in rs]),
+            "alignment_scale": np.mean([r["alignment_scale"] for r in rs]),
+        }
+        print(
+            k,
+            " ".join(
+                f"{m}={row[m] if row[m] is None else round(row[m], 3)}"
+                for m in ("merged_fscore@0.01", "merged_fscore@0.02", "merged_fscore@0.05", "count_merged", "reg_err")
+            ),
+            " ".join(f"{m}={v:.3f}" for m, v in extra.items()),
+        )
 
 
 if __name__ == "__main__":

@@ -50,10 +50,18 @@ def view_rows(checkpoint: str | None, dataset: Path, views: int, max_objects: in
             rp, rg = pz - np.median(pz), gz - np.median(gz)
             pred_fg = r.fg_prob[k] > 0.5
             thr = np.abs(r.colors_rgb[k] - np.asarray(FIXED_BACKGROUND_RGB, np.float32)).max(-1) > 0.02
-            rows.append({"uid": obj.uid, "view": k, "fg_iou": float((pred_fg & fg).sum() / max(1, (pred_fg | fg).sum())),
-                         "threshold_iou": float((thr & fg).sum() / max(1, (thr | fg).sum())),
-                         "depth_err": float(np.abs(pz - gz).mean()), "relief_err": float(np.abs(rp - rg).mean()),
-                         "relief_std_pred": float(rp.std()), "relief_std_gt": float(rg.std())})
+            rows.append(
+                {
+                    "uid": obj.uid,
+                    "view": k,
+                    "fg_iou": float((pred_fg & fg).sum() / max(1, (pred_fg | fg).sum())),
+                    "threshold_iou": float((thr & fg).sum() / max(1, (thr | fg).sum())),
+                    "depth_err": float(np.abs(pz - gz).mean()),
+                    "relief_err": float(np.abs(rp - rg).mean()),
+                    "relief_std_pred": float(rp.std()),
+                    "relief_std_gt": float(rg.std()),
+                }
+            )
     return rows
 
 
@@ -62,12 +70,16 @@ def summary_table(rows: list[dict]) -> str:
     for name, sel in (("view 0", lambda r: r["view"] == 0), ("views 1..", lambda r: r["view"] > 0)):
         rs = [r for r in rows if sel(r)]
         if rs:
-            lines.append(f"| {name} | {len(rs)} | " + " | ".join(f"{np.mean([r[c] for r in rs]):.3f}" for c in COLUMNS) + " |")
+            lines.append(
+                f"| {name} | {len(rs)} | " + " | ".join(f"{np.mean([r[c] for r in rs]):.3f}" for c in COLUMNS) + " |"
+            )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m polysense.model.evaluation.diagnose_views", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m polysense.model.evaluation.diagnose_views", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--views", type=int, default=4)

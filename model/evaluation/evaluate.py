@@ -38,6 +38,7 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import dataset_format, frames
 from polysense.model.evaluation import metrics as M
 
@@ -355,11 +356,18 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
     if reconstructor is None:
         from polysense.model.reconstruction.view_alignment import AlignConfig
 
-        reconstructor = Reconstructor(cfg.checkpoint, device=cfg.device, consistency_footprints=cfg.consistency_footprints,
-                                      carve_dilate_px=cfg.carve_dilate_px, carve_estimated_poses=cfg.carve_estimated_poses,
-                                      incremental=cfg.incremental, align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
-                                      azimuth_checkpoint=cfg.azimuth_checkpoint, azimuth_top_bins=cfg.azimuth_top_bins,
-                                      reference=cfg.reference)
+        reconstructor = Reconstructor(
+            cfg.checkpoint,
+            device=cfg.device,
+            consistency_footprints=cfg.consistency_footprints,
+            carve_dilate_px=cfg.carve_dilate_px,
+            carve_estimated_poses=cfg.carve_estimated_poses,
+            incremental=cfg.incremental,
+            align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
+            azimuth_checkpoint=cfg.azimuth_checkpoint,
+            azimuth_top_bins=cfg.azimuth_top_bins,
+            reference=cfg.reference,
+        )
     rec = reconstructor
     records = []
     for d in objs:

@@ -35,6 +35,7 @@ Protocol (what :mod:`polysense.model.evaluation.evaluate` does with these functi
 from __future__ import annotations
 
 import numpy as np
+
 from polysense.core import frames
 
 DEFAULT_TAUS = (0.01, 0.02, 0.05)

@@ -24,8 +24,9 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from polysense.core import frames
 from torch import Tensor
+
+from polysense.core import frames
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,16 +52,30 @@ def _project(means_w: Tensor, cov_w: Tensor, world_from_cam: Tensor, K_px: Tenso
     mu = frames.project_points_cv(torch.cat([p[:, :2], zs[:, None]], 1), K_px)
     fx, fy = K_px[0, 0], K_px[1, 1]
     zero = torch.zeros_like(zs)
-    J = torch.stack([torch.stack([fx / zs, zero, -fx * p[:, 0] / zs**2], -1),
-                     torch.stack([zero, fy / zs, -fy * p[:, 1] / zs**2], -1)], 1)  # [N, 2, 3]
+    J = torch.stack(
+        [
+            torch.stack([fx / zs, zero, -fx * p[:, 0] / zs**2], -1),
+            torch.stack([zero, fy / zs, -fy * p[:, 1] / zs**2], -1),
+        ],
+        1,
+    )  # [N, 2, 3]
     cov_c = R @ cov_w @ R.T
     cov2 = J @ cov_c @ J.transpose(1, 2) + cfg.dilation_px2 * torch.eye(2, dtype=means_w.dtype, device=means_w.device)
     return z, mu, cov2, ok
 
 
-def render_gaussians(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: Tensor, world_from_cam: Tensor,
-                     K_px: Tensor, width: int, height: int, background: Tensor | None = None,
-                     cfg: RenderConfig | None = None) -> tuple[Tensor, Tensor]:
+def render_gaussians(
+    means_w: Tensor,
+    cov_w: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    world_from_cam: Tensor,
+    K_px: Tensor,
+    width: int,
+    height: int,
+    background: Tensor | None = None,
+    cfg: RenderConfig | None = None,
+) -> tuple[Tensor, Tensor]:
     """Render Gaussians (world frame ``means_w`` [N,3], ``cov_w`` [N,3,3], ``colors`` [N,3], ``opacities`` [N])
     into a camera (``world_from_cam`` [4,4] OpenCV, the dataset's convention; ``K_px`` [3,3]): (rgb [H,W,3], alpha [H,W]), differentiable
     in every input. ``background`` [3] (default black) fills what the Gaussians leave transparent."""
@@ -76,8 +91,11 @@ def render_gaussians(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: 
     a, b, c = cov2[:, 0, 0], cov2[:, 0, 1], cov2[:, 1, 1]
     det = (a * c - b * b).clamp_min(1e-12)
     ia, ib, ic = c / det, -b / det, a / det  # inverse 2D covariance
-    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=dev) + 0.5,
-                          torch.arange(width, dtype=dtype, device=dev) + 0.5, indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=dtype, device=dev) + 0.5,
+        torch.arange(width, dtype=dtype, device=dev) + 0.5,
+        indexing="ij",
+    )
     du = u.reshape(1, -1) - mu[:, 0:1]  # [N, P]
     dv = v.reshape(1, -1) - mu[:, 1:2]
     power = -0.5 * (ia[:, None] * du * du + 2 * ib[:, None] * du * dv + ic[:, None] * dv * dv)
@@ -90,9 +108,18 @@ def render_gaussians(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: 
     return rgb.reshape(height, width, 3), acc.reshape(height, width)
 
 
-def render_gaussians_reference(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: Tensor,
-                               world_from_cam: Tensor, K_px: Tensor, width: int, height: int,
-                               background: Tensor | None = None, cfg: RenderConfig | None = None) -> tuple[Tensor, Tensor]:
+def render_gaussians_reference(
+    means_w: Tensor,
+    cov_w: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    world_from_cam: Tensor,
+    K_px: Tensor,
+    width: int,
+    height: int,
+    background: Tensor | None = None,
+    cfg: RenderConfig | None = None,
+) -> tuple[Tensor, Tensor]:
     """Per-pixel, per-Gaussian loop twin of :func:`render_gaussians` (same model; for tests, tiny sizes)."""
     cfg = cfg or RenderConfig()
     dtype = means_w.dtype
@@ -126,9 +153,18 @@ def gsplat_usable(device: torch.device | str) -> bool:
     return True
 
 
-def render_gaussians_gsplat(means_w: Tensor, cov_w: Tensor, colors: Tensor, opacities: Tensor, world_from_cam: Tensor,
-                            K_px: Tensor, width: int, height: int, background: Tensor | None = None,
-                            cfg: RenderConfig | None = None) -> tuple[Tensor, Tensor]:
+def render_gaussians_gsplat(
+    means_w: Tensor,
+    cov_w: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    world_from_cam: Tensor,
+    K_px: Tensor,
+    width: int,
+    height: int,
+    background: Tensor | None = None,
+    cfg: RenderConfig | None = None,
+) -> tuple[Tensor, Tensor]:
     """:func:`render_gaussians` (same arguments and outputs) through ``gsplat.rasterization`` (classic mode,
     explicit covariances, float32, CUDA tensors only). gsplat's pixel centres are at ``(j + 0.5, i + 0.5)`` and its
     ``eps2d`` is this module's ``dilation_px2``, so the two agree up to gsplat's culling shortcuts."""
@@ -140,9 +176,23 @@ def render_gaussians_gsplat(means_w: Tensor, cov_w: Tensor, colors: Tensor, opac
     f32 = {"dtype": torch.float32, "device": means_w.device}
     cam_from_world = frames.invert_rigid(world_from_cam.to(**f32))  # gsplat's viewmat
     bg = torch.zeros(3, **f32) if background is None else background.to(**f32)
-    rgb, alpha, _ = rasterization(means_w.float(), None, None, opacities.float(), colors.float(), cam_from_world[None],
-                                  K_px.to(**f32)[None], width, height, near_plane=cfg.near, eps2d=cfg.dilation_px2,
-                                  packed=False, backgrounds=bg[None], covars=cov_w.float(), rasterize_mode="classic")
+    rgb, alpha, _ = rasterization(
+        means_w.float(),
+        None,
+        None,
+        opacities.float(),
+        colors.float(),
+        cam_from_world[None],
+        K_px.to(**f32)[None],
+        width,
+        height,
+        near_plane=cfg.near,
+        eps2d=cfg.dilation_px2,
+        packed=False,
+        backgrounds=bg[None],
+        covars=cov_w.float(),
+        rasterize_mode="classic",
+    )
     return rgb[0].to(means_w.dtype), alpha[0, ..., 0].to(means_w.dtype)
 
 
@@ -154,7 +204,9 @@ def select_renderer(backend: str, device: torch.device | str):
         return render_gaussians
     if backend in ("gsplat", "auto"):
         if not gsplat_usable(device):
-            raise ValueError(f"render backend 'gsplat' needs a CUDA device and the gsplat package (device {device}); "
-                             "use 'torch' or 'auto'")
+            raise ValueError(
+                f"render backend 'gsplat' needs a CUDA device and the gsplat package (device {device}); "
+                "use 'torch' or 'auto'"
+            )
         return render_gaussians_gsplat
     raise ValueError(f"unknown render backend {backend!r}: expected 'auto', 'torch' or 'gsplat'")

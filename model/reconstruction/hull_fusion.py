@@ -24,6 +24,7 @@ import dataclasses
 from typing import Literal
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.model.reconstruction.silhouette import inside_silhouette_many
 
@@ -44,8 +45,9 @@ class HullFusionConfig:
     """Bisection steps on the entry and the exit (each halves the sample spacing)."""
 
 
-def _inside_all(points: np.ndarray, cam_from_cam0: np.ndarray, K_px: np.ndarray, fg: np.ndarray,
-                own_view: np.ndarray) -> np.ndarray:
+def _inside_all(
+    points: np.ndarray, cam_from_cam0: np.ndarray, K_px: np.ndarray, fg: np.ndarray, own_view: np.ndarray
+) -> np.ndarray:
     """Bool [...]: the points (reference frame) land on foreground in every view but their own.
 
     points [R, S, 3] for R rays with S samples each; own_view [R] (-1: no own view, e.g. a query Gaussian)."""
@@ -59,9 +61,17 @@ def _inside_all(points: np.ndarray, cam_from_cam0: np.ndarray, K_px: np.ndarray,
     return inside.reshape(R, S)
 
 
-def ray_hull_interval(origins: np.ndarray, dirs: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray,
-                      cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray, own_view: np.ndarray,
-                      cfg: HullFusionConfig = HullFusionConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ray_hull_interval(
+    origins: np.ndarray,
+    dirs: np.ndarray,
+    t_lo: np.ndarray,
+    t_hi: np.ndarray,
+    cam0_from_cam: np.ndarray,
+    K_px: np.ndarray,
+    fg: np.ndarray,
+    own_view: np.ndarray,
+    cfg: HullFusionConfig = HullFusionConfig(),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """First interval of each ray inside the visual hull of the masks (its own view excluded).
 
     origins, dirs [R,3] (unit dirs, reference frame), search range t_lo..t_hi [R]. Returns (entry [R],
@@ -94,8 +104,14 @@ def ray_hull_interval(origins: np.ndarray, dirs: np.ndarray, t_lo: np.ndarray, t
     return np.where(hit, entry, np.nan), np.where(hit, exit_, np.nan), hit
 
 
-def fuse_into_hull(means_cam0: np.ndarray, source_view: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray,
-                   fg: np.ndarray, cfg: HullFusionConfig = HullFusionConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fuse_into_hull(
+    means_cam0: np.ndarray,
+    source_view: np.ndarray,
+    cam0_from_cam: np.ndarray,
+    K_px: np.ndarray,
+    fg: np.ndarray,
+    cfg: HullFusionConfig = HullFusionConfig(),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moved Gaussian centres [N,3], keep [N] bool and each centre's new / old distance to its camera [N]
     (1 where unmoved; a pixel Gaussian's footprint and scales grow with it).
 
@@ -120,8 +136,9 @@ def fuse_into_hull(means_cam0: np.ndarray, source_view: np.ndarray, cam0_from_ca
     ray = means[pix] - origins
     t_pred = np.linalg.norm(ray, axis=1)
     dirs = ray / np.maximum(t_pred, 1e-12)[:, None]
-    entry, exit_, hit = ray_hull_interval(origins, dirs, cfg.near_frac * t_pred, cfg.far_frac * t_pred,
-                                          cam0_from_cam, K_px, fg, src[pix], cfg)
+    entry, exit_, hit = ray_hull_interval(
+        origins, dirs, cfg.near_frac * t_pred, cfg.far_frac * t_pred, cam0_from_cam, K_px, fg, src[pix], cfg
+    )
     if cfg.mode == "clip":
         t_new = np.clip(t_pred, entry, exit_)
     elif cfg.mode == "entry":
@@ -136,9 +153,17 @@ def fuse_into_hull(means_cam0: np.ndarray, source_view: np.ndarray, cam0_from_ca
     return out, keep, ratio
 
 
-def ray_hull_interval_reference(origins: np.ndarray, dirs: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray,
-                                cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray, own_view: np.ndarray,
-                                samples: int = 4000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ray_hull_interval_reference(
+    origins: np.ndarray,
+    dirs: np.ndarray,
+    t_lo: np.ndarray,
+    t_hi: np.ndarray,
+    cam0_from_cam: np.ndarray,
+    K_px: np.ndarray,
+    fg: np.ndarray,
+    own_view: np.ndarray,
+    samples: int = 4000,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Slow twin of :func:`ray_hull_interval`: one ray at a time, a dense scan, explicit matrix inverses."""
     entry, exit_, hit = np.full(len(origins), np.nan), np.full(len(origins), np.nan), np.zeros(len(origins), bool)
     for r in range(len(origins)):

@@ -34,6 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.model.reconstruction.view_alignment import silhouette_cost
 
@@ -108,19 +109,30 @@ def scale_translations(cam0_from_cam: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
-def silhouette_disagreement(cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray,
-                            K_px: np.ndarray, masks: np.ndarray) -> float:
+def silhouette_disagreement(
+    cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray, K_px: np.ndarray, masks: np.ndarray
+) -> float:
     """Mean over views i >= 1 of the registration's silhouette cost (view_alignment.silhouette_cost): the fraction
     of view i's points [N_i,3] (own frame) outside view 0's silhouette, and of ``reference`` [M,3] (view 0's
     frame: its points and the query Gaussians) outside view i's."""
-    costs = [silhouette_cost(cam0_from_cam[i], points_own[i], reference, K_px[i], K_px[0], masks[i], masks[0])
-             for i in range(1, len(cam0_from_cam)) if len(points_own[i])]
+    costs = [
+        silhouette_cost(cam0_from_cam[i], points_own[i], reference, K_px[i], K_px[0], masks[i], masks[0])
+        for i in range(1, len(cam0_from_cam))
+        if len(points_own[i])
+    ]
     return float(np.mean(costs)) if costs else 0.0
 
 
-def fit_translation_scale(cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray,
-                          K_px: np.ndarray, masks: np.ndarray, lo: float = 1e-3, hi: float = 1e3,
-                          steps: int = 121) -> tuple[float, float]:
+def fit_translation_scale(
+    cam0_from_cam: np.ndarray,
+    points_own: list[np.ndarray],
+    reference: np.ndarray,
+    K_px: np.ndarray,
+    masks: np.ndarray,
+    lo: float = 1e-3,
+    hi: float = 1e3,
+    steps: int = 121,
+) -> tuple[float, float]:
     """(scale, its silhouette disagreement): a log grid from ``lo`` to ``hi``, then a finer grid (2 % steps)
     about the best. The lowest scale wins a tie. One view, or poses without translation: (1.0, 0.0)."""
     if len(cam0_from_cam) < 2 or np.abs(cam0_from_cam[1:, :3, 3]).max() < 1e-12:

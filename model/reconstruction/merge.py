@@ -53,9 +53,10 @@ import math
 
 import numpy as np
 import torch
+from torch import Tensor
+
 from polysense.core import frames
 from polysense.model.gaussians import GaussianSet, quat_wxyz_to_matrix
-from torch import Tensor
 
 _EPS_W = 1e-8
 _MIN_SCALE = 1e-7
@@ -236,8 +237,16 @@ def _packed_moments(g: GaussianSet, fp: np.ndarray, rot: Tensor, normals: Tensor
     cov6 = _sym6((R * s2[:, None, :]) @ R.transpose(0, 2, 1))  # R diag(s^2) R^T
     normals = normals.double().numpy()
     colors = g.colors_rgb.double().numpy()
-    cols = [np.ones((len(w), 1)), means, cov6 + _outer6(means), colors, colors**2, fp[:, None], _outer6(normals),
-            g.opacities.double().numpy()[:, None]]
+    cols = [
+        np.ones((len(w), 1)),
+        means,
+        cov6 + _outer6(means),
+        colors,
+        colors**2,
+        fp[:, None],
+        _outer6(normals),
+        g.opacities.double().numpy()[:, None],
+    ]
     return np.concatenate([w[:, None] * np.concatenate(cols, 1), g.confidence.double().numpy()[:, None]], 1)
 
 
@@ -268,8 +277,9 @@ def _group_stats(rows: np.ndarray, order: np.ndarray, starts: np.ndarray) -> tup
     return thin_var, c_var, fp_mean, spread
 
 
-def _planar_ok(thin_var: np.ndarray, c_var: np.ndarray, fp_mean: np.ndarray, spread: np.ndarray,
-               cfg: MergeConfig) -> np.ndarray:
+def _planar_ok(
+    thin_var: np.ndarray, c_var: np.ndarray, fp_mean: np.ndarray, spread: np.ndarray, cfg: MergeConfig
+) -> np.ndarray:
     """The acceptance test of one group on its own (planar for its normals' coherence, colours agree)."""
     max_sin2 = math.sin(math.radians(cfg.normal_coherence_deg)) ** 2
     tol = np.where(spread <= max_sin2, max(cfg.planarity_tol, cfg.coherent_planarity_tol), cfg.planarity_tol)
@@ -469,6 +479,7 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
                 key = tuple(int(v) for v in np.floor(means[i] / (2.0**level)))
                 key = key + ((nbins[i],) if cfg.split_by_normal else (-1,))
                 cells.setdefault(key, []).append(i)
+
             def test(members: list[int]) -> tuple[bool, float, float]:
                 """(passes on its own, thinnest-axis variance, mean footprint) of one group."""
                 W = sum(w_all[i] for i in members)
@@ -490,8 +501,11 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
                     by_view: dict[int, list[int]] = {}
                     for i in members:
                         by_view.setdefault(max(int(g.view_index[i]), -1), []).append(i)
-                    ok = (len(by_view) > 1 and all(test(m)[0] for m in by_view.values())
-                          and thin_var <= (cfg.cross_view_planarity_tol * fp_mean) ** 2)
+                    ok = (
+                        len(by_view) > 1
+                        and all(test(m)[0] for m in by_view.values())
+                        and thin_var <= (cfg.cross_view_planarity_tol * fp_mean) ** 2
+                    )
                 for i in members:
                     if ok:
                         group_of[i] = (level, key, "ok")

@@ -31,6 +31,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+
 from polysense.core import frames
 
 
@@ -300,9 +301,11 @@ def extract_mesh(
     if completion is not None and cfg.completion_azimuths > 0 and len(completion) > 0:
         keep = completion.opacities.detach().cpu().numpy() >= cfg.completion_min_opacity
         if keep.any():
-            comp = (completion.means.detach().double().cpu().numpy()[keep],
-                    completion.scales.detach().abs().amax(-1).double().cpu().numpy()[keep],
-                    completion.colors_rgb.detach().double().cpu().numpy()[keep])
+            comp = (
+                completion.means.detach().double().cpu().numpy()[keep],
+                completion.scales.detach().abs().amax(-1).double().cpu().numpy()[keep],
+                completion.colors_rgb.detach().double().cpu().numpy()[keep],
+            )
             pts = np.concatenate([pts, comp[0]])
     vol = TSDFVolume.from_points(pts, cfg)
     for i in range(len(depth_z)):
@@ -314,8 +317,12 @@ def extract_mesh(
 
         h, w = np.shape(depth_z)[1:]
         for T in completion_cameras(comp[0].mean(0), cfg):
-            d, col = splat_depth(frames.transform_points(frames.invert_rigid(T), comp[0]), comp[1], comp[2], K_px[0], w, h)
-            vol.integrate(d, K_px[0], T, np.isfinite(d).astype(np.float32), col, weight=cfg.completion_weight, carve=False)
+            d, col = splat_depth(
+                frames.transform_points(frames.invert_rigid(T), comp[0]), comp[1], comp[2], K_px[0], w, h
+            )
+            vol.integrate(
+                d, K_px[0], T, np.isfinite(d).astype(np.float32), col, weight=cfg.completion_weight, carve=False
+            )
     return vol.extract()
 
 

@@ -15,6 +15,7 @@ plain-loop twin for tests.
 from __future__ import annotations
 
 import numpy as np
+
 from polysense.core import frames
 
 
@@ -29,8 +30,16 @@ def _disc_setup(points_cam: np.ndarray, sigma: np.ndarray, K_px: np.ndarray, rad
     return u, v, z, r, ok
 
 
-def splat_depth(points_cam: np.ndarray, sigma: np.ndarray, colors: np.ndarray, K_px: np.ndarray, width: int,
-                height: int, radius_sigmas: float = 1.5, max_radius_px: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def splat_depth(
+    points_cam: np.ndarray,
+    sigma: np.ndarray,
+    colors: np.ndarray,
+    K_px: np.ndarray,
+    width: int,
+    height: int,
+    radius_sigmas: float = 1.5,
+    max_radius_px: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
     """(depth_z [H,W] with +inf where nothing lands, colour [H,W,3]) of discs at points [N,3] with sigmas [N]
     and colours [N,3]."""
     u, v, z, r, ok = _disc_setup(points_cam, sigma, K_px, radius_sigmas, max_radius_px)
@@ -59,8 +68,16 @@ def splat_depth(points_cam: np.ndarray, sigma: np.ndarray, colors: np.ndarray, K
     return depth.reshape(height, width), color.reshape(height, width, 3)
 
 
-def splat_depth_reference(points_cam: np.ndarray, sigma: np.ndarray, colors: np.ndarray, K_px: np.ndarray, width: int,
-                          height: int, radius_sigmas: float = 1.5, max_radius_px: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def splat_depth_reference(
+    points_cam: np.ndarray,
+    sigma: np.ndarray,
+    colors: np.ndarray,
+    K_px: np.ndarray,
+    width: int,
+    height: int,
+    radius_sigmas: float = 1.5,
+    max_radius_px: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
     """Plain-loop twin of :func:`splat_depth`."""
     u, v, z, r, ok = _disc_setup(points_cam, sigma, K_px, radius_sigmas, max_radius_px)
     depth = np.full((height, width), np.inf)

@@ -33,8 +33,9 @@ import dataclasses
 import math
 
 import numpy as np
-from polysense.core import frames
 from scipy.spatial import cKDTree
+
+from polysense.core import frames
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,8 +118,9 @@ def _dense_symmetric(a: np.ndarray, b_rot: np.ndarray) -> np.ndarray:
     return 0.5 * (np.sqrt(d2.min(2)).mean(1) + np.sqrt(d2.min(1)).mean(1))
 
 
-def shape_distance(a: np.ndarray, b: np.ndarray, cfg: ReferenceConfig = ReferenceConfig(),
-                   hypotheses: np.ndarray | None = None) -> float:
+def shape_distance(
+    a: np.ndarray, b: np.ndarray, cfg: ReferenceConfig = ReferenceConfig(), hypotheses: np.ndarray | None = None
+) -> float:
     """Similarity-invariant distance between two normalized clouds (:func:`normalized_cloud`), see the module
     docstring. Every step is batched over hypotheses with dense [H, M, N] distances (clouds are small)."""
     H = rotation_hypotheses(cfg) if hypotheses is None else hypotheses

@@ -19,8 +19,9 @@ that view's silhouette (object-centric captures keep the object in frame). numpy
 from __future__ import annotations
 
 import numpy as np
-from polysense.core import frames
 from scipy import ndimage
+
+from polysense.core import frames
 
 
 def _pixels_of_cam_points(points_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -28,8 +29,11 @@ def _pixels_of_cam_points(points_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.
     flat = points_cam.reshape(-1, 3)
     uv = frames.project_points_cv(np.where((flat[:, 2] > 1e-9)[:, None], flat, [0.0, 0.0, 1.0]), K_px)
     shape = points_cam.shape[:-1]
-    return (np.floor(uv[:, 0]).astype(np.int64).reshape(shape), np.floor(uv[:, 1]).astype(np.int64).reshape(shape),
-            points_cam[..., 2])
+    return (
+        np.floor(uv[:, 0]).astype(np.int64).reshape(shape),
+        np.floor(uv[:, 1]).astype(np.int64).reshape(shape),
+        points_cam[..., 2],
+    )
 
 
 def _on_mask(points_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
@@ -42,18 +46,24 @@ def _on_mask(points_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.nda
     return out
 
 
-def project_to_pixels(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project_to_pixels(
+    points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Integer pixel (col, row) [N] and z [N] of points [N,3] in one view (cam0_from_cam [4,4], K [3,3])."""
     return _pixels_of_cam_points(frames.transform_points(frames.invert_rigid(cam0_from_cam), points_cam0), K_px)
 
 
-def inside_silhouette(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+def inside_silhouette(
+    points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray
+) -> np.ndarray:
     """Bool [N]: the point is in front of the camera and lands on a foreground pixel of ``fg`` [H,W]."""
     p = frames.transform_points(frames.invert_rigid(cam0_from_cam), np.asarray(points_cam0, np.float64))
     return _on_mask(p, K_px, fg)
 
 
-def inside_silhouette_many(points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+def inside_silhouette_many(
+    points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray
+) -> np.ndarray:
     """Bool [P, N]: :func:`inside_silhouette` for P poses at once. ``points_src`` [N,3] in any frame,
     ``cam_from_src`` [P,4,4] the view's camera from that frame."""
     T = np.asarray(cam_from_src, np.float64)
@@ -61,7 +71,9 @@ def inside_silhouette_many(points_src: np.ndarray, cam_from_src: np.ndarray, K_p
     return _on_mask(q, K_px, fg)
 
 
-def inside_silhouette_reference(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
+def inside_silhouette_reference(
+    points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray
+) -> np.ndarray:
     """Slow twin of :func:`inside_silhouette` (one point at a time, explicit matrix inverse)."""
     cam_from_cam0 = np.linalg.inv(cam0_from_cam)
     out = []
@@ -83,8 +95,15 @@ def dilate_masks(fg: np.ndarray, pixels: int) -> np.ndarray:
     return np.stack([ndimage.binary_dilation(m, structure=st) for m in fg.astype(bool)])
 
 
-def silhouette_keep(points_cam0: np.ndarray, cam0_from_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray,
-                    source_view: np.ndarray, dilate_px: int = 2, max_outside_views: int = 0) -> np.ndarray:
+def silhouette_keep(
+    points_cam0: np.ndarray,
+    cam0_from_cam: np.ndarray,
+    K_px: np.ndarray,
+    fg: np.ndarray,
+    source_view: np.ndarray,
+    dilate_px: int = 2,
+    max_outside_views: int = 0,
+) -> np.ndarray:
     """Bool [N]: keep the points inside the dilated silhouettes of all views but their own.
 
     ``source_view`` [N] is each point's view (-1 for query Gaussians, which are tested against every view);

@@ -22,10 +22,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from polysense.core import frames
-from polysense.model.reconstruction.silhouette import inside_silhouette, inside_silhouette_many
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+
+from polysense.core import frames
+from polysense.model.reconstruction.silhouette import inside_silhouette, inside_silhouette_many
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +82,9 @@ def trimmed_residual(src: np.ndarray, tree: cKDTree, T: np.ndarray, trim: float)
     return float(np.sort(d)[:keep].mean())
 
 
-def trimmed_icp(src: np.ndarray, tree: cKDTree, ref: np.ndarray, init: np.ndarray, cfg: AlignConfig) -> tuple[np.ndarray, float]:
+def trimmed_icp(
+    src: np.ndarray, tree: cKDTree, ref: np.ndarray, init: np.ndarray, cfg: AlignConfig
+) -> tuple[np.ndarray, float]:
     """Refine ``init`` (ref_from_src 4x4) by trimmed point-to-point ICP; returns (transform, residual)."""
     T = init.copy()
     keep = max(3, int(cfg.trim * len(src)))
@@ -106,8 +109,15 @@ def orbit_hypotheses(src_centre: np.ndarray, ref_centre: np.ndarray, cfg: AlignC
     return out
 
 
-def silhouette_cost(T: np.ndarray, src: np.ndarray, ref: np.ndarray, K_i: np.ndarray, K_0: np.ndarray,
-                    fg_i: np.ndarray, fg_0: np.ndarray) -> float:
+def silhouette_cost(
+    T: np.ndarray,
+    src: np.ndarray,
+    ref: np.ndarray,
+    K_i: np.ndarray,
+    K_0: np.ndarray,
+    fg_i: np.ndarray,
+    fg_0: np.ndarray,
+) -> float:
     """Mean of: the fraction of ``ref`` (view 0 frame) outside view i's silhouette when view i sits at
     ``T`` (cam0_from_cam_i), and the fraction of ``src`` (view i frame) outside view 0's silhouette."""
     out_i = 1.0 - inside_silhouette(ref, T, K_i, fg_i).mean()
@@ -115,8 +125,15 @@ def silhouette_cost(T: np.ndarray, src: np.ndarray, ref: np.ndarray, K_i: np.nda
     return 0.5 * float(out_i + out_0)
 
 
-def _pattern_search(T: np.ndarray, best: float, objective, pivot: np.ndarray, size: float,
-                    steps_deg: tuple[float, ...] = (8.0, 4.0, 2.0), shift_frac: float = 0.1) -> tuple[float, np.ndarray]:
+def _pattern_search(
+    T: np.ndarray,
+    best: float,
+    objective,
+    pivot: np.ndarray,
+    size: float,
+    steps_deg: tuple[float, ...] = (8.0, 4.0, 2.0),
+    shift_frac: float = 0.1,
+) -> tuple[float, np.ndarray]:
     """Greedy coordinate search: rotations about ``pivot`` (3 axes) and shifts (3 axes) of decreasing size,
     kept while they lower ``objective(T)``. Returns (best value, best T)."""
     for step in steps_deg:
@@ -140,8 +157,15 @@ def _pattern_search(T: np.ndarray, best: float, objective, pivot: np.ndarray, si
     return best, T
 
 
-def register_view(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, T_init: np.ndarray, cfg: AlignConfig,
-                  rng: np.random.Generator, sil: tuple | None = None) -> dict:
+def register_view(
+    src: np.ndarray,
+    ref: np.ndarray,
+    ref_visible: np.ndarray,
+    T_init: np.ndarray,
+    cfg: AlignConfig,
+    rng: np.random.Generator,
+    sil: tuple | None = None,
+) -> dict:
     """Best ``cam0_from_cam`` of one view: ``src`` [N,3] its own-frame points, ``ref`` [M,3] the reference cloud
     (view 0 frame), ``ref_visible`` view 0's own visible points (for the centre offset), ``T_init`` the
     network's pose, ``sil`` = (K_i, K_0, mask_i, mask_0) for the silhouette term or None.
@@ -161,8 +185,11 @@ def register_view(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, T_i
     best = (s_net, T_net, r_net, sil_net, "network pose + ICP")
     coarse_cfg = dataclasses.replace(cfg, icp_iters=cfg.coarse_iters)
     # object centres: the completed reference's mean; for view i the same offset behind its visible surface
-    src_centre = (np.array([*src[:, :2].mean(0), np.median(src[:, 2]) + ref_centre[2] - np.median(ref_visible[:, 2])])
-                  if len(ref_visible) else src.mean(0))
+    src_centre = (
+        np.array([*src[:, :2].mean(0), np.median(src[:, 2]) + ref_centre[2] - np.median(ref_visible[:, 2])])
+        if len(ref_visible)
+        else src.mean(0)
+    )
     coarse = [trimmed_icp(few, tree, ref, T0, coarse_cfg) for T0 in orbit_hypotheses(src_centre, ref_centre, cfg)]
     ranked = sorted(((*score(T0, r0), T0) for T0, r0 in coarse), key=lambda x: x[0])
     for _, _, T0 in ranked[: cfg.refine_top]:
@@ -171,20 +198,39 @@ def register_view(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, T_i
             if sc < best[0]:
                 best = (sc, T, r, cost, "orbit search + ICP")
     if sil is not None:  # local pattern search on the score (small rotations about the object, small shifts)
-        _, T = _pattern_search(best[1], score(best[1], trimmed_residual(few, tree, best[1], cfg.trim))[0],
-                               lambda T: score(T, trimmed_residual(few, tree, T, cfg.trim))[0],
-                               frames.transform_points(best[1], src).mean(0), size)
+        _, T = _pattern_search(
+            best[1],
+            score(best[1], trimmed_residual(few, tree, best[1], cfg.trim))[0],
+            lambda T: score(T, trimmed_residual(few, tree, T, cfg.trim))[0],
+            frames.transform_points(best[1], src).mean(0),
+            size,
+        )
         sc, cost = score(T, trimmed_residual(src, tree, T, cfg.trim))
         if sc < best[0]:
             best = (sc, T, trimmed_residual(src, tree, T, cfg.trim), cost, best[4] + " + silhouette refinement")
     sc, T, r, cost, method = best
     trusted = sil is None or cost <= cfg.max_silhouette_cost
-    return {"T": T, "method": method, "score": sc, "residual": r, "silhouette_cost": cost, "network_score": s_net,
-            "network_residual": r_net, "trusted": bool(trusted)}
+    return {
+        "T": T,
+        "method": method,
+        "score": sc,
+        "residual": r,
+        "silhouette_cost": cost,
+        "network_score": s_net,
+        "network_residual": r_net,
+        "trusted": bool(trusted),
+    }
 
 
-def lookat_search(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, rotations: list[np.ndarray],
-                  cfg: AlignConfig, rng: np.random.Generator, sil: tuple) -> dict:
+def lookat_search(
+    src: np.ndarray,
+    ref: np.ndarray,
+    ref_visible: np.ndarray,
+    rotations: list[np.ndarray],
+    cfg: AlignConfig,
+    rng: np.random.Generator,
+    sil: tuple,
+) -> dict:
     """Best ``cam0_from_cam`` of one view among look-at poses: both optical axes pass through the object
     centre, view 0 sits at its median visible depth + ``cfg.lookat_offset`` from it, view i has one of the
     ``rotations`` (cam0_from_cam [3,3], e.g. from the azimuth classifier) and a searched distance. Scored
@@ -200,24 +246,43 @@ def lookat_search(src: np.ndarray, ref: np.ndarray, ref_visible: np.ndarray, rot
     R = np.repeat(np.asarray(rotations, np.float64), len(dist), 0)  # [H, 3, 3]
     hyp = np.repeat(np.eye(4)[None], len(R), 0)
     hyp[:, :3, :3] = R
-    hyp[:, :3, 3] = np.array([0.0, 0.0, d0]) - R[:, :, 2] * np.tile(dist, len(rotations))[:, None]  # centre on both axes
-    cost = 0.5 * ((1 - inside_silhouette_many(ref_few, np.linalg.inv(hyp), K_i, m_i).mean(1))
-                  + (1 - inside_silhouette_many(few, hyp, K_0, m_0).mean(1)))
+    hyp[:, :3, 3] = (
+        np.array([0.0, 0.0, d0]) - R[:, :, 2] * np.tile(dist, len(rotations))[:, None]
+    )  # centre on both axes
+    cost = 0.5 * (
+        (1 - inside_silhouette_many(ref_few, np.linalg.inv(hyp), K_i, m_i).mean(1))
+        + (1 - inside_silhouette_many(few, hyp, K_0, m_0).mean(1))
+    )
     moved = np.einsum("hij,nj->hni", hyp[:, :3, :3], few) + hyp[:, None, :3, 3]
     d = tree.query(moved.reshape(-1, 3))[0].reshape(len(hyp), -1)
     score = cost + np.sort(d, 1)[:, : int(cfg.trim * d.shape[1])].mean(1) / size
     j = int(np.argmin(score))
-    return {"T": hyp[j], "method": "azimuth classifier + look-at distance search", "score": float(score[j]),
-            "residual": float(trimmed_residual(src, tree, hyp[j], cfg.trim)), "silhouette_cost": float(cost[j]),
-            "network_score": float("nan"), "network_residual": float("nan"),
-            "trusted": bool(cost[j] <= cfg.max_silhouette_cost)}
+    return {
+        "T": hyp[j],
+        "method": "azimuth classifier + look-at distance search",
+        "score": float(score[j]),
+        "residual": float(trimmed_residual(src, tree, hyp[j], cfg.trim)),
+        "silhouette_cost": float(cost[j]),
+        "network_score": float("nan"),
+        "network_residual": float("nan"),
+        "trusted": bool(cost[j] <= cfg.max_silhouette_cost),
+    }
 
 
-def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred: np.ndarray, query_points: np.ndarray,
-                cfg: AlignConfig | None = None, rng: np.random.Generator | None = None,
-                K_px: np.ndarray | None = None, start: int = 1, fixed_poses: np.ndarray | None = None,
-                fixed_trusted: np.ndarray | None = None, view_seed: int | None = None,
-                rotation_hypotheses: list[list[np.ndarray]] | None = None) -> tuple[np.ndarray, list[dict]]:
+def align_views(
+    points_own: np.ndarray,
+    fg_prob: np.ndarray,
+    cam0_from_cam_pred: np.ndarray,
+    query_points: np.ndarray,
+    cfg: AlignConfig | None = None,
+    rng: np.random.Generator | None = None,
+    K_px: np.ndarray | None = None,
+    start: int = 1,
+    fixed_poses: np.ndarray | None = None,
+    fixed_trusted: np.ndarray | None = None,
+    view_seed: int | None = None,
+    rotation_hypotheses: list[list[np.ndarray]] | None = None,
+) -> tuple[np.ndarray, list[dict]]:
     """New ``cam0_from_cam`` [V,4,4] for every view (view 0 stays the identity).
 
     points_own: [V,H,W,3] each view's predicted points in its own OpenCV camera frame; fg_prob: [V,H,W];
@@ -247,7 +312,8 @@ def align_views(points_own: np.ndarray, fg_prob: np.ndarray, cam0_from_cam_pred:
     info: list[dict] = [{"view": 0, "method": "reference", "trusted": True}]
     if len(ref) < 10:
         return np.asarray(cam0_from_cam_pred, np.float64), info + [
-            {"view": i, "method": "network (empty reference)", "trusted": False} for i in range(1, v)]
+            {"view": i, "method": "network (empty reference)", "trusted": False} for i in range(1, v)
+        ]
     use_sil = K_px is not None and cfg.silhouette_weight > 0
     if use_sil:
         from polysense.model.reconstruction.silhouette import dilate_masks

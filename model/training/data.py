@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+
 from polysense.core import dataset_format, exr_io, frames, seeding
 
 Split = Literal["train", "val", "all"]
@@ -96,8 +97,10 @@ def resize_area(image: np.ndarray, size: int) -> np.ndarray:
         return image.reshape(size, f, size, f, -1).mean(axis=(1, 3)).astype(np.float32)
     from PIL import Image
 
-    chans = [np.asarray(Image.fromarray(image[..., c].astype(np.float32), "F").resize((size, size), Image.BOX))
-             for c in range(image.shape[2])]
+    chans = [
+        np.asarray(Image.fromarray(image[..., c].astype(np.float32), "F").resize((size, size), Image.BOX))
+        for c in range(image.shape[2])
+    ]
     return np.stack(chans, -1).astype(np.float32)
 
 
@@ -155,7 +158,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
         if "rgb" not in f or "depth" not in f:
             raise ValueError(f"{obj_dir}/cameras.json: a view lacks 'rgb' or 'depth' files")
         left, top, side = center_square_crop_box(cam.width, cam.height)
-        crop = lambda a, t=top, l=left, s=side: a[t:t + s, l:l + s]  # noqa: E731
+        crop = lambda a, t=top, l=left, s=side: a[t : t + s, l : l + s]  # noqa: E731
         try:
             with Image.open(obj_dir / f["rgb"]) as im:
                 rgba = np.asarray(im.convert("RGBA"), dtype=np.float32) / 255.0
@@ -186,7 +189,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
             c += 3
         if "lidar" in cfg.sensors:
             if lidar_world is not None:
-                ex[..., c:c + 2] = sparse_depth_image(lidar_world, K, cam.world_from_cam, size)
+                ex[..., c : c + 2] = sparse_depth_image(lidar_world, K, cam.world_from_cam, size)
             c += 2
         extras.append(ex.astype(np.float16))
     surf_rel = meta.get("files", {}).get("surface_points", "points/surface.npz")
@@ -196,10 +199,17 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
     with np.load(surf_path) as z:
         surface = np.asarray(z["points_world"], np.float32)
     return ObjectViews(
-        uid=str(meta.get("uid", obj_dir.name)), family=str(meta.get("family", "")),
-        categories=list(meta.get("categories", [])), rgb_premul=np.stack(rgbp), alpha=np.stack(alphas),
-        depth_z=np.stack(depths), normal_world=np.stack(normals), K_px=np.stack(Ks), world_from_cam=np.stack(w2c),
-        extras=np.stack(extras), surface_world=surface,
+        uid=str(meta.get("uid", obj_dir.name)),
+        family=str(meta.get("family", "")),
+        categories=list(meta.get("categories", [])),
+        rgb_premul=np.stack(rgbp),
+        alpha=np.stack(alphas),
+        depth_z=np.stack(depths),
+        normal_world=np.stack(normals),
+        K_px=np.stack(Ks),
+        world_from_cam=np.stack(w2c),
+        extras=np.stack(extras),
+        surface_world=surface,
     )
 
 
@@ -236,8 +246,13 @@ def sparse_depth_image(points_world: np.ndarray, K_px: np.ndarray, world_from_ca
 # --- items -----------------------------------------------------------------------------------------
 
 
-def make_item(obj: ObjectViews, order: np.ndarray, cfg: DataConfig, rng: np.random.Generator,
-              background_rgb: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def make_item(
+    obj: ObjectViews,
+    order: np.ndarray,
+    cfg: DataConfig,
+    rng: np.random.Generator,
+    background_rgb: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Arrays for the views ``order`` of one object, targets in the frame of view ``order[0]``.
 
     images [V,C,S,S] (model input); rgb [V,S,S,3]; fg [V,S,S]; valid [V,S,S] bool; points_cam0 [V,S,S,3];
@@ -275,12 +290,20 @@ def make_item(obj: ObjectViews, order: np.ndarray, cfg: DataConfig, rng: np.rand
     else:
         pick = rng.choice(len(vv), cfg.colour_points, replace=len(vv) < cfg.colour_points)
         vv, jj, ii = vv[pick], jj[pick], ii[pick]
-        rays = np.stack([(ii + 0.5 - obj.K_px[vv, 0, 2]) / obj.K_px[vv, 0, 0],
-                         (jj + 0.5 - obj.K_px[vv, 1, 2]) / obj.K_px[vv, 1, 1], np.ones(len(vv))], -1)
+        rays = np.stack(
+            [
+                (ii + 0.5 - obj.K_px[vv, 0, 2]) / obj.K_px[vv, 0, 0],
+                (jj + 0.5 - obj.K_px[vv, 1, 2]) / obj.K_px[vv, 1, 1],
+                np.ones(len(vv)),
+            ],
+            -1,
+        )
         p_cam = rays * obj.depth_z[vv, jj, ii][:, None]
         c0 = cam0_from_world[None] @ obj.world_from_cam[vv]  # [Pc,4,4]
         cp = np.einsum("nij,nj->ni", c0[:, :3, :3], p_cam) + c0[:, :3, 3]
-        crgb = obj.rgb_premul[vv, jj, ii].astype(np.float32) / np.maximum(obj.alpha[vv, jj, ii, None].astype(np.float32), 1e-3)
+        crgb = obj.rgb_premul[vv, jj, ii].astype(np.float32) / np.maximum(
+            obj.alpha[vv, jj, ii, None].astype(np.float32), 1e-3
+        )
     return {
         "images": images.astype(np.float32),
         "rgb": rgb,
@@ -303,8 +326,9 @@ class ObjectDataset(torch.utils.data.Dataset):
     epoch and step), so items are reproducible whatever worker loads them.
     """
 
-    def __init__(self, roots: list[str | Path] | str | Path, cfg: DataConfig, split: Split = "train",
-                 progress: bool = False) -> None:
+    def __init__(
+        self, roots: list[str | Path] | str | Path, cfg: DataConfig, split: Split = "train", progress: bool = False
+    ) -> None:
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         dirs: list[Path] = []
         for r in roots:

@@ -32,8 +32,9 @@ import dataclasses
 
 import torch
 import torch.nn.functional as F
-from polysense.model.network import ReconOutput
 from torch import Tensor
+
+from polysense.model.network import ReconOutput
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,8 +97,9 @@ def gt_scale(batch: dict[str, Tensor]) -> Tensor:
     return torch.where(valid.flatten(1).sum(1) > 0, s, fallback).clamp_min(1e-3)
 
 
-def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
-                   generator: torch.Generator | None = None) -> dict[str, Tensor]:
+def compute_losses(
+    out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig, generator: torch.Generator | None = None
+) -> dict[str, Tensor]:
     """All loss terms (scalars) and their weighted sum under key ``total``."""
     b, v, H, W = out.fg_logit.shape
     s = gt_scale(batch)  # [B]
@@ -171,7 +173,9 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     depth_own = _gt_own_depth(batch)  # [B, V, H, W]
     foot = depth_own / (batch["focal_frac"] * W).view(b, v, 1, 1)
     target_sigma = (0.7 * foot).clamp_min(1e-4)
-    log_err = (torch.log(out.pixel_scales[..., :2]) - torch.log(target_sigma)[..., None]).abs().mean(-1)  # in-plane sigmas (a surfel's third is derived)
+    log_err = (
+        (torch.log(out.pixel_scales[..., :2]) - torch.log(target_sigma)[..., None]).abs().mean(-1)
+    )  # in-plane sigmas (a surfel's third is derived)
     terms["scale"] = (log_err * validf).sum() / n_valid
 
     names = ["point", "normal", "fg", "pixel_opacity", "camera", "chamfer", "query_opacity", "colour", "scale"]
@@ -182,8 +186,13 @@ def compute_losses(out: ReconOutput, batch: dict[str, Tensor], cfg: LossConfig,
     return terms
 
 
-def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Tensor, cfg: LossConfig,
-                generator: torch.Generator | None = None) -> Tensor:
+def render_loss(
+    out: ReconOutput,
+    batch: dict[str, Tensor],
+    pix_cam0_gt_pose: Tensor,
+    cfg: LossConfig,
+    generator: torch.Generator | None = None,
+) -> Tensor:
     """The optional rendering term (module docstring): mean over items and input views."""
     from polysense.model.gaussians import covariances_from_scales_quats
     from polysense.model.reconstruction.gaussian_render import select_renderer
@@ -193,8 +202,15 @@ def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Te
     gt_T = batch["cam0_from_cam"]
     R_gt = gt_T[..., :3, :3]
     fg_small = F.interpolate(batch["fg"].reshape(b * v, 1, H, W), size=(S, S), mode="area").reshape(b, v, S, S)
-    rgb_small = F.interpolate((batch["rgb"] * batch["fg"][..., None]).reshape(b * v, H, W, 3).permute(0, 3, 1, 2),
-                              size=(S, S), mode="area").permute(0, 2, 3, 1).reshape(b, v, S, S, 3)  # premultiplied
+    rgb_small = (
+        F.interpolate(
+            (batch["rgb"] * batch["fg"][..., None]).reshape(b * v, H, W, 3).permute(0, 3, 1, 2),
+            size=(S, S),
+            mode="area",
+        )
+        .permute(0, 2, 3, 1)
+        .reshape(b, v, S, S, 3)
+    )  # premultiplied
     cov_own = covariances_from_scales_quats(out.pixel_scales, out.pixel_quats_own_wxyz)  # [B, V, H, W, 3, 3]
     cov0 = R_gt[:, :, None, None] @ cov_own @ R_gt[:, :, None, None].transpose(-1, -2)
     opac = out.pixel_opacity * out.fg_prob
@@ -205,8 +221,13 @@ def render_loss(out: ReconOutput, batch: dict[str, Tensor], pix_cam0_gt_pose: Te
         if len(sel) > cfg.render_pixel_gaussians:
             sel = sel[torch.randperm(len(sel), generator=generator, device=sel.device)[: cfg.render_pixel_gaussians]]
         means = torch.cat([out.query_means[i], pix_cam0_gt_pose[i].reshape(-1, 3)[sel]], 0)
-        cov = torch.cat([covariances_from_scales_quats(out.query_scales[i], out.query_quats_wxyz[i]),
-                         cov0[i].reshape(-1, 3, 3)[sel]], 0)
+        cov = torch.cat(
+            [
+                covariances_from_scales_quats(out.query_scales[i], out.query_quats_wxyz[i]),
+                cov0[i].reshape(-1, 3, 3)[sel],
+            ],
+            0,
+        )
         colors = torch.cat([out.query_rgb[i], out.pixel_rgb[i].reshape(-1, 3)[sel]], 0)
         opacities = torch.cat([out.query_opacity[i], opac[i].reshape(-1)[sel]], 0)
         for j in range(v):

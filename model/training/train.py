@@ -29,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ModelConfig, ReconNet
 from polysense.model.training.data import DataConfig, ObjectDataset, collate, extra_channels
@@ -87,17 +88,42 @@ def preset(name: str) -> TrainConfig:
     """The named preset (see module docstring)."""
     if name == "tiny":
         return TrainConfig(
-            model=ModelConfig(image_size=32, patch=8, dim=32, heads=2, depth=1, head_hidden=8, num_queries=16,
-                              gaussians_per_query=2, query_layers=1, detail_channels=(8, 16)),
+            model=ModelConfig(
+                image_size=32,
+                patch=8,
+                dim=32,
+                heads=2,
+                depth=1,
+                head_hidden=8,
+                num_queries=16,
+                gaussians_per_query=2,
+                query_layers=1,
+                detail_channels=(8, 16),
+            ),
             data=DataConfig(image_size=32, max_views=4, surface_points=512, colour_points=256),
-            loss=LossConfig(chamfer_pixel_points=256), steps=20, batch_size=2, warmup_steps=2, val_every=10,
-            val_objects=2, val_views=2, ckpt_every=10, progress=False,
+            loss=LossConfig(chamfer_pixel_points=256),
+            steps=20,
+            batch_size=2,
+            warmup_steps=2,
+            val_every=10,
+            val_objects=2,
+            val_views=2,
+            ckpt_every=10,
+            progress=False,
         )
     if name == "cpu":
         return TrainConfig(steps=9000, lr=1e-3, data=DataConfig(max_views=6), loss=LossConfig(camera=0.1, fg=1.0))
     if name == "gpu":
-        return TrainConfig(batch_size=32, steps=20000, lr=8e-4, warmup_steps=500, val_every=1000, ckpt_every=1000,
-                           num_workers=6, val_objects=64)
+        return TrainConfig(
+            batch_size=32,
+            steps=20000,
+            lr=8e-4,
+            warmup_steps=500,
+            val_every=1000,
+            ckpt_every=1000,
+            num_workers=6,
+            val_objects=64,
+        )
     raise ValueError(f"model/training/train.py: unknown preset {name!r}; expected tiny, cpu or gpu")
 
 
@@ -222,7 +248,9 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.model.in_channels != expected_in:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, in_channels=expected_in))
     if cfg.model.image_size != cfg.data.image_size:
-        raise ValueError(f"model/training/train.py: model.image_size {cfg.model.image_size} != data.image_size {cfg.data.image_size}")
+        raise ValueError(
+            f"model/training/train.py: model.image_size {cfg.model.image_size} != data.image_size {cfg.data.image_size}"
+        )
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     use_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
@@ -252,11 +280,14 @@ def train(cfg: TrainConfig) -> dict:
         missing, unexpected = model.load_state_dict(ckpt.read_safetensors(Path(cfg.init_from)), strict=False)
         new_modules = [k for k in missing if not k.startswith(_GROWABLE)]
         if new_modules or unexpected:
-            raise ValueError(f"{cfg.init_from}: weights do not fit --model (missing {new_modules[:5]}, "
-                             f"unexpected {unexpected[:5]})")
+            raise ValueError(
+                f"{cfg.init_from}: weights do not fit --model (missing {new_modules[:5]}, unexpected {unexpected[:5]})"
+            )
         if missing and is_main:
-            print(f"init_from {cfg.init_from}: {len(missing)} tensors of added modules start fresh "
-                  f"({sorted({k.split('.')[0] for k in missing})})")
+            print(
+                f"init_from {cfg.init_from}: {len(missing)} tensors of added modules start fresh "
+                f"({sorted({k.split('.')[0] for k in missing})})"
+            )
     if cfg.resume and last.is_file():
         state = ckpt.read_safetensors(last)
         model.load_state_dict(state)
@@ -268,12 +299,25 @@ def train(cfg: TrainConfig) -> dict:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if use_cuda else None)
 
     train_ds = ObjectDataset(cfg.data_roots, cfg.data, "train", progress=cfg.progress and is_main)
-    val_ds = ObjectDataset(cfg.data_roots, dataclasses.replace(cfg.data, background="fixed", max_objects=cfg.val_objects),
-                           "val", progress=cfg.progress and is_main) if cfg.val_every > 0 else None
+    val_ds = (
+        ObjectDataset(
+            cfg.data_roots,
+            dataclasses.replace(cfg.data, background="fixed", max_objects=cfg.val_objects),
+            "val",
+            progress=cfg.progress and is_main,
+        )
+        if cfg.val_every > 0
+        else None
+    )
     sampler = StepBatchSampler(len(train_ds), cfg, rank, world, start_step)
-    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate,
-                                         num_workers=cfg.num_workers, pin_memory=use_cuda,
-                                         persistent_workers=cfg.num_workers > 0)
+    loader = torch.utils.data.DataLoader(
+        train_ds,
+        batch_sampler=sampler,
+        collate_fn=collate,
+        num_workers=cfg.num_workers,
+        pin_memory=use_cuda,
+        persistent_workers=cfg.num_workers > 0,
+    )
     bar = None
     if is_main and cfg.progress:
         from tqdm import tqdm
@@ -299,7 +343,9 @@ def train(cfg: TrainConfig) -> dict:
         for g in optimizer.param_groups:
             g["lr"] = lr_at(step, cfg)
         out = model(batch["images"])
-        terms = compute_losses(out, batch, cfg.loss, generator=torch.Generator(device=device).manual_seed(cfg.seed + step))
+        terms = compute_losses(
+            out, batch, cfg.loss, generator=torch.Generator(device=device).manual_seed(cfg.seed + step)
+        )
         optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -310,32 +356,49 @@ def train(cfg: TrainConfig) -> dict:
         compute_s += t_prev - t_data
         last_terms = {k: float(v.detach()) for k, v in terms.items()}
         if is_main:
-            rec = {"step": step, "loss": last_terms["total"], "lr": lr_at(step - 1, cfg), "grad_norm": float(grad_norm),
-                   "views": int(batch["images"].shape[1]),
-                   **{f"train_{k}": v for k, v in last_terms.items() if k != "total"}}
+            rec = {
+                "step": step,
+                "loss": last_terms["total"],
+                "lr": lr_at(step - 1, cfg),
+                "grad_norm": float(grad_norm),
+                "views": int(batch["images"].shape[1]),
+                **{f"train_{k}": v for k, v in last_terms.items() if k != "total"},
+            }
             if step % max(1, cfg.steps // 200) == 0 or step == cfg.steps:
                 curve.append(rec)
             if bar is not None:
                 elapsed = wait_s + compute_s
                 bar.update(1)
-                bar.set_postfix(loss=f"{last_terms['total']:.3f}", sps=f"{samples / max(elapsed, 1e-9):.1f}",
-                                wait=f"{100 * wait_s / max(elapsed, 1e-9):.1f}%", v=rec["views"])
+                bar.set_postfix(
+                    loss=f"{last_terms['total']:.3f}",
+                    sps=f"{samples / max(elapsed, 1e-9):.1f}",
+                    wait=f"{100 * wait_s / max(elapsed, 1e-9):.1f}%",
+                    v=rec["views"],
+                )
         if val_ds is not None and len(val_ds) and (step % cfg.val_every == 0 or step == cfg.steps):
             if is_main:
                 vrec = {"step": step, **validate(model, val_ds, cfg, device)}
                 curve.append(vrec)
                 if bar is not None:
-                    bar.write(f"step {step}: val total {vrec['val_total']:.4f} chamfer {vrec['val_chamfer']:.4f} "
-                              f"point_err {vrec['val_point_err']:.4f}")
+                    bar.write(
+                        f"step {step}: val total {vrec['val_total']:.4f} chamfer {vrec['val_chamfer']:.4f} "
+                        f"point_err {vrec['val_point_err']:.4f}"
+                    )
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             save(step)
     if bar is not None:
         bar.close()
     elapsed = wait_s + compute_s
     summary = {
-        "start_step": start_step, "final_step": step, "final_terms": last_terms, "run_dir": str(run_dir),
-        "samples_per_s": samples / max(elapsed, 1e-9), "data_wait_fraction": wait_s / max(elapsed, 1e-9),
-        "digest": weights_digest(model), "rank": rank, "world_size": world,
+        "start_step": start_step,
+        "final_step": step,
+        "final_terms": last_terms,
+        "run_dir": str(run_dir),
+        "samples_per_s": samples / max(elapsed, 1e-9),
+        "data_wait_fraction": wait_s / max(elapsed, 1e-9),
+        "digest": weights_digest(model),
+        "rank": rank,
+        "world_size": world,
     }
     if is_main:
         final = ckpt.save_model(run_dir / "model.safetensors", model, meta={"step": step, "train_config": cfg.run_dir})
@@ -363,14 +426,18 @@ def cli_main(argv: list[str] | None = None) -> int:
     for i, a in enumerate(args):
         if a == "--preset" and i + 1 < len(args):
             name = args[i + 1]
-            del args[i:i + 2]
+            del args[i : i + 2]
             break
         if a.startswith("--preset="):
             name = a.split("=", 1)[1]
             del args[i]
             break
-    cfg = tyro.cli(TrainConfig, default=preset(name), args=args,
-                   description=f"Train the polysense reconstruction model (preset {name!r}; --preset tiny|cpu|gpu).")
+    cfg = tyro.cli(
+        TrainConfig,
+        default=preset(name),
+        args=args,
+        description=f"Train the polysense reconstruction model (preset {name!r}; --preset tiny|cpu|gpu).",
+    )
     summary = train(cfg)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({k: v for k, v in summary.items() if k != "final_terms"}))

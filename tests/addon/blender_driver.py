@@ -57,6 +57,7 @@ def check_import_export(zip_path, ply_path, out_path, degree):
 
     install(zip_path)
     from polysense.core import frames  # after install: polysense.core must come from the bundled wheel
+
     assert bpy.ops.polysense.import_gaussian_ply(filepath=ply_path) == {"FINISHED"}
     obj = bpy.context.active_object
     mesh = obj.data
@@ -175,7 +176,9 @@ def check_render(zip_path, ply_path, png_path):
     scene = bpy.context.scene
     for o in list(scene.objects):
         bpy.data.objects.remove(o)
-    assert bpy.ops.polysense.import_gaussian_ply(filepath=ply_path, axes="NONE", display_mode="ELLIPSOIDS") == {"FINISHED"}
+    assert bpy.ops.polysense.import_gaussian_ply(filepath=ply_path, axes="NONE", display_mode="ELLIPSOIDS") == {
+        "FINISHED"
+    }
     obj = bpy.context.active_object
     cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
     scene.collection.objects.link(cam)
@@ -209,6 +212,7 @@ def check_reconstruction_import(zip_path, out_dir, bad_dir):
 
     install(zip_path)
     from polysense.core import frames  # after install (see check_import_export)
+
     mod = importlib.import_module(MODULE + ".reconstruction_import")
     before = data_counts()
     try:

@@ -18,6 +18,7 @@ import numpy as np
 import plyfile
 import pytest
 from conftest import require
+
 from polysense.core import frames
 from polysense.core import gaussian_ply as gp
 
@@ -81,7 +82,9 @@ def test_bad_files_rejected_scene_unchanged(tmp_path, ext_zip, rng):
     mesh_ply = tmp_path / "plain_mesh.ply"
     v = np.array([(0, 0, 0), (1, 0, 0), (0, 1, 0)], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
     f = np.array([([0, 1, 2],)], dtype=[("vertex_indices", "i4", (3,))])
-    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(f, "face")]).write(str(mesh_ply))
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex"), plyfile.PlyElement.describe(f, "face")]).write(
+        str(mesh_ply)
+    )
     cut = tmp_path / "truncated.ply"
     plyfile_gaussians(cut, rng, 100, 3)
     cut.write_bytes(cut.read_bytes()[:-100])
@@ -192,6 +195,7 @@ def test_reconstruct_operator_end_to_end(tmp_path, ext_zip):
 def _checkpoint(tmp_path: Path) -> Path:
     """The trained default checkpoint when present, else a seeded untrained one (exercises the plumbing)."""
     import torch
+
     from polysense.model import checkpoint as ckpt
     from polysense.model.network import ModelConfig, ReconNet
 
@@ -206,7 +210,9 @@ def _render_input_views(tmp_path: Path) -> list[Path]:
     script = tmp_path / "render_inputs.py"
     script.write_text(RENDER_INPUTS)
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "render_user")}
-    proc = subprocess.run([sys.executable, str(script), str(tmp_path)], env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tmp_path)], env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return sorted(tmp_path.glob("input_*.png"))
 

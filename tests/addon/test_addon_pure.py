@@ -8,6 +8,7 @@ import threading
 
 import numpy as np
 import pytest
+
 from polysense.addon import gaussian_object as go
 from polysense.addon import reconstruct_runner as rr
 
@@ -36,7 +37,9 @@ def test_attribute_encoding_round_trips_bits(rng, code):
 
 
 def test_external_command_and_progress_parsing():
-    opts = rr.ReconstructOptions(checkpoint="/w.safetensors", outputs=("gaussians", "cameras"), max_gaussians=5000, merge=False)
+    opts = rr.ReconstructOptions(
+        checkpoint="/w.safetensors", outputs=("gaussians", "cameras"), max_gaussians=5000, merge=False
+    )
     cmd = rr.external_command("/py", ["/a.png", "/b.png"], "/out", opts)
     assert cmd[:5] == ["/py", "-m", "polysense.model.reconstruction.reconstruct", "/a.png", "/b.png"]
     assert cmd[cmd.index("-o") + 1] == "/out" and "--progress-jsonl" in cmd and "--no-merge" in cmd
@@ -76,10 +79,15 @@ def _fake_python(tmp_path, body: str):
 
 
 def test_subprocess_relays_progress_and_outputs(tmp_path):
-    py = _fake_python(tmp_path, "for i in range(3):\n    print(json.dumps({'stage': 's', 'progress': i / 2}), flush=True)\n"
-                      "print('noise')\nprint(json.dumps({'done': True, 'outputs': {'gaussians': 'g.ply'}}))")
+    py = _fake_python(
+        tmp_path,
+        "for i in range(3):\n    print(json.dumps({'stage': 's', 'progress': i / 2}), flush=True)\n"
+        "print('noise')\nprint(json.dumps({'done': True, 'outputs': {'gaussians': 'g.ply'}}))",
+    )
     seen = []
-    out = rr.run_subprocess(py, ["/a.png"], tmp_path / "out", rr.ReconstructOptions(), progress=lambda s, f: seen.append(f))
+    out = rr.run_subprocess(
+        py, ["/a.png"], tmp_path / "out", rr.ReconstructOptions(), progress=lambda s, f: seen.append(f)
+    )
     assert out == {"gaussians": "g.ply"} and seen == [0.0, 0.5, 1.0]
 
 
@@ -87,10 +95,19 @@ def test_subprocess_failure_and_cancel(tmp_path):
     py = _fake_python(tmp_path, "print('Traceback: boom', file=sys.stderr); sys.exit(3)")
     with pytest.raises(rr.ReconstructError, match="exit code 3.*boom"):
         rr.run_subprocess(py, ["/a.png"], tmp_path / "o1", rr.ReconstructOptions())
-    slow = _fake_python(tmp_path / ".." / tmp_path.name, "print(json.dumps({'stage': 's', 'progress': 0}), flush=True)\ntime.sleep(60)")
+    slow = _fake_python(
+        tmp_path / ".." / tmp_path.name, "print(json.dumps({'stage': 's', 'progress': 0}), flush=True)\ntime.sleep(60)"
+    )
     cancel = threading.Event()
     with pytest.raises(rr.ReconstructCancelled):
-        rr.run_subprocess(slow, ["/a.png"], tmp_path / "o2", rr.ReconstructOptions(), progress=lambda s, f: cancel.set(), cancel=cancel)
+        rr.run_subprocess(
+            slow,
+            ["/a.png"],
+            tmp_path / "o2",
+            rr.ReconstructOptions(),
+            progress=lambda s, f: cancel.set(),
+            cancel=cancel,
+        )
 
 
 def test_external_python_missing_torch_is_reported(tmp_path):
@@ -99,7 +116,9 @@ def test_external_python_missing_torch_is_reported(tmp_path):
     with pytest.raises(rr.ReconstructError, match="not found"):
         rr.check_external_python(str(tmp_path / "nothing"))
     script = tmp_path / "notorch"
-    script.write_text(f"#!{sys.executable}\nimport sys\nprint(\"ModuleNotFoundError: No module named 'torch'\", file=sys.stderr)\nsys.exit(1)\n")
+    script.write_text(
+        f"#!{sys.executable}\nimport sys\nprint(\"ModuleNotFoundError: No module named 'torch'\", file=sys.stderr)\nsys.exit(1)\n"
+    )
     script.chmod(0o755)
     with pytest.raises(rr.ReconstructError, match="cannot import torch.*No module named 'torch'"):
         rr.check_external_python(str(script))

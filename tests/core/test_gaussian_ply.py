@@ -7,6 +7,7 @@ import math
 import numpy as np
 import plyfile
 import pytest
+
 from polysense.core import gaussian_ply as gp
 
 

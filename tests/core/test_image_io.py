@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from PIL import Image
+
 from polysense.core import exr_io
 from polysense.core.image_io import composite_on_background, linear_to_srgb, load_image, srgb_to_linear
 
@@ -56,8 +57,15 @@ def test_exr_is_linear_and_encoded_to_srgb(tmp_path):
     np.testing.assert_allclose(srgb_to_linear(linear_to_srgb(np.array([0.01, 0.3, 0.9]))), [0.01, 0.3, 0.9], atol=1e-5)
 
 
-@pytest.mark.parametrize("name,data", [("bad.png", b"\x89PNG\r\n\x1a\nnot really"), ("bad.jpg", b"\xff\xd8garbage"),
-                                       ("bad.exr", b"v/1\x01junk"), ("empty.png", b"")])
+@pytest.mark.parametrize(
+    "name,data",
+    [
+        ("bad.png", b"\x89PNG\r\n\x1a\nnot really"),
+        ("bad.jpg", b"\xff\xd8garbage"),
+        ("bad.exr", b"v/1\x01junk"),
+        ("empty.png", b""),
+    ],
+)
 def test_corrupt_file_raises_value_error_naming_it(tmp_path, name, data):
     (tmp_path / name).write_bytes(data)
     with pytest.raises(ValueError, match=name):

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import require
+
 from polysense.core import exr_io, frames
 from polysense.core.cameras import Camera, CameraConfig, sample_cameras
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
@@ -155,6 +156,7 @@ def test_blender_z_pass_is_planar_depth_and_background_is_inf(tmp_path):
 def test_same_seed_same_uid_is_deterministic(tmp_path):
     require("bpy")
     from PIL import Image
+
     from polysense.generator import cycles_render
 
     cfg = cycles_render.CyclesConfig(samples=4)
@@ -192,6 +194,7 @@ def test_different_uid_changes_the_noise_seed(tmp_path):
 def test_textured_material_shows_its_texture(tmp_path):
     require("bpy")
     from PIL import Image
+
     from polysense.generator import cycles_render
 
     quad_v = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
@@ -217,6 +220,7 @@ def test_textured_material_shows_its_texture(tmp_path):
 def test_glass_renders(tmp_path):
     require("bpy")
     from PIL import Image
+
     from polysense.generator import cycles_render
 
     glass = Material("glass", (1.0, 1.0, 1.0), roughness=0.0, ior=1.45, transmission=1.0)
@@ -287,6 +291,7 @@ def test_cycles_render_rejects_unknown_sensor(tmp_path):
 def test_vertex_colors_multiply_base_color(tmp_path):
     require("bpy")
     from PIL import Image
+
     from polysense.generator import cycles_render
 
     quad_v = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])

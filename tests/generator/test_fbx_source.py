@@ -71,6 +71,7 @@ def test_fbx_round_trip_geometry_and_materials(tmp_path):
 def test_fbx_winding_is_outward(tmp_path):
     require("bpy")
     import trimesh
+
     from polysense.generator.fbx_source import load_fbx_parts
 
     path = tmp_path / "box.fbx"

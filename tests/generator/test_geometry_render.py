@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import require
+
 from polysense.core import exr_io, frames
 from polysense.core.cameras import Camera, CameraConfig, sample_cameras
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
@@ -94,6 +95,7 @@ def test_geometry_files_lie_on_mesh(tmp_path):
     _require_pyrender()
     import trimesh
     from PIL import Image
+
     from polysense.generator import geometry_render as gr
 
     ctx = make_ctx(box_torus_asset(), tmp_path)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import normalized_asset, require
+
 from polysense.generator import lidar
 from polysense.generator.asset import Material, ObjectAsset, Part
 from polysense.generator.lidar_presets import (

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import require
+
 from polysense.core import frames
 from polysense.core.cameras import Camera
 from polysense.core.exr_io import read_exr
@@ -28,12 +29,19 @@ def test_bsdf_mapping_by_category() -> None:
     cfg = mr.PolarizationConfig()
     tex = np.zeros((4, 4, 3), np.uint8)
     tex[..., 0] = 255
-    want = {"textured_diffuse": "pplastic", "textureless": "pplastic", "glossy_plastic": "pplastic",
-            "metal": "roughconductor", "glass": "dielectric"}
+    want = {
+        "textured_diffuse": "pplastic",
+        "textureless": "pplastic",
+        "glossy_plastic": "pplastic",
+        "metal": "roughconductor",
+        "glass": "dielectric",
+    }
     for cat, plugin in want.items():
         spec = mr.bsdf_spec(Material(cat, roughness=0.6), cfg)
         assert spec["type"] == plugin, cat
-    diffuse = mr.bsdf_spec(Material("textured_diffuse", roughness=0.1, texture_rgb=tex, base_color_rgb=(0.5, 1, 1)), cfg)
+    diffuse = mr.bsdf_spec(
+        Material("textured_diffuse", roughness=0.1, texture_rgb=tex, base_color_rgb=(0.5, 1, 1)), cfg
+    )
     assert diffuse["alpha"] >= cfg.diffuse_min_alpha
     np.testing.assert_allclose(diffuse["diffuse_reflectance"]["data_linear_rgb"][0, 0], [0.5, 0, 0])
     assert mr.bsdf_spec(Material("glossy_plastic", roughness=0.9), cfg)["alpha"] <= cfg.glossy_max_alpha
@@ -69,8 +77,10 @@ def test_crease_normals_match_reference(angle_deg: float) -> None:
 
 
 def test_emitters_conserve_blender_power() -> None:
-    rig = LightRig((Light("point", (0, 0, 3), (1.0, 0.5, 1.0), 100.0), Light("area", (3, 0, 0), (1, 1, 1), 200.0, 0.5)),
-                   (0.1, 0.1, 0.1))
+    rig = LightRig(
+        (Light("point", (0, 0, 3), (1.0, 0.5, 1.0), 100.0), Light("area", (3, 0, 0), (1, 1, 1), 200.0, 0.5)),
+        (0.1, 0.1, 0.1),
+    )
     em = mr.emitter_specs(rig)
     np.testing.assert_allclose(em["light_0"]["intensity"]["value"], np.array([1, 0.5, 1]) * 100 / (4 * math.pi))
     area = em["light_1"]
@@ -103,15 +113,26 @@ def mi():
 def _two_part_asset() -> ObjectAsset:
     sph = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
     tor = trimesh.creation.torus(major_radius=0.35, minor_radius=0.08, major_sections=32, minor_sections=12)
-    return ObjectAsset("t_sphere_torus", "test", (
-        Part(np.asarray(sph.vertices) + [0, 0, 0.1], np.asarray(sph.faces), Material("glossy_plastic", (0.8, 0.2, 0.2), 0.2)),
-        Part(np.asarray(tor.vertices) - [0, 0, 0.2], np.asarray(tor.faces), Material("metal", (0.9, 0.8, 0.6), 0.3)),
-    ))
+    return ObjectAsset(
+        "t_sphere_torus",
+        "test",
+        (
+            Part(
+                np.asarray(sph.vertices) + [0, 0, 0.1],
+                np.asarray(sph.faces),
+                Material("glossy_plastic", (0.8, 0.2, 0.2), 0.2),
+            ),
+            Part(
+                np.asarray(tor.vertices) - [0, 0, 0.2], np.asarray(tor.faces), Material("metal", (0.9, 0.8, 0.6), 0.3)
+            ),
+        ),
+    )
 
 
 def _rig(ambient: float = 0.2) -> LightRig:
-    return LightRig((Light("area", (2, 2, 3), (1, 1, 1), 300.0, 1.0), Light("point", (-2, 1, 2), (1, 1, 1), 80.0)),
-                    (ambient,) * 3)
+    return LightRig(
+        (Light("area", (2, 2, 3), (1, 1, 1), 300.0, 1.0), Light("point", (-2, 1, 2), (1, 1, 1), 80.0)), (ambient,) * 3
+    )
 
 
 def _raycast_mask(asset: ObjectAsset, cam: Camera) -> np.ndarray:
@@ -169,8 +190,12 @@ def test_render_writes_physical_stokes_and_matching_silhouette(mi, tmp_path: Pat
         d = read_exr(tmp_path / files["dolp"])["Y"]
         a = read_exr(tmp_path / files["aolp"])["Y"]
         assert d.min() >= 0 and d.max() <= 1 and a.min() >= 0 and a.max() < np.pi
-        imgs = np.stack([np.stack([read_exr(tmp_path / files[f"pol_{g:03d}"])[c] for c in "RGB"], -1)
-                         for g in pol.POLARIZER_ANGLES_DEG])  # [4,H,W,3]
+        imgs = np.stack(
+            [
+                np.stack([read_exr(tmp_path / files[f"pol_{g:03d}"])[c] for c in "RGB"], -1)
+                for g in pol.POLARIZER_ANGLES_DEG
+            ]
+        )  # [4,H,W,3]
         np.testing.assert_allclose(pol.stokes_from_polarizer_images(*imgs), s[..., :3], rtol=1e-5, atol=1e-5)
         from PIL import Image
 
@@ -193,8 +218,12 @@ def _sphere_asset(material: Material) -> ObjectAsset:
 
 @pytest.mark.mitsuba
 def test_depolarizing_diffuse_has_dolp_near_zero(mi, tmp_path: Path) -> None:
-    cam = Camera(frames.K_from_fov(math.radians(40), 32, 32),
-                 frames.look_at_world_from_cam_cv((1.8, -0.6, 0.7), np.zeros(3)), 32, 32)
+    cam = Camera(
+        frames.K_from_fov(math.radians(40), 32, 32),
+        frames.look_at_world_from_cam_cv((1.8, -0.6, 0.7), np.zeros(3)),
+        32,
+        32,
+    )
     asset_d = _sphere_asset(Material("textureless", (0.7, 0.7, 0.7), roughness=0.8))
     asset_g = _sphere_asset(Material("glossy_plastic", (0.7, 0.7, 0.7), roughness=0.1))
     fg = _raycast_mask(asset_d, cam)
@@ -224,7 +253,9 @@ def _plane_view(theta_deg: float, roll_deg: float = 0.0) -> tuple[Camera, LightR
 @pytest.mark.mitsuba
 def test_brewster_reflection_of_smooth_dielectric(mi, tmp_path: Path) -> None:
     quad_v = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], float)
-    quad = ObjectAsset("t_plane", "test", (Part(quad_v, np.array([[0, 1, 2], [0, 2, 3]]), Material("glass", ior=1.5, roughness=0.0)),))
+    quad = ObjectAsset(
+        "t_plane", "test", (Part(quad_v, np.array([[0, 1, 2], [0, 2, 3]]), Material("glass", ior=1.5, roughness=0.0)),)
+    )
     cfg = mr.PolarizationConfig(samples=64)
     res = {}
     for theta, roll in ((0.0, 0.0), (BREWSTER_DEG, 0.0), (BREWSTER_DEG, -30.0)):
@@ -259,20 +290,38 @@ def test_texture_orientation(mi, tmp_path: Path) -> None:
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
     mat = Material("textured_diffuse", (1, 1, 1), texture_rgb=tex)
     asset = ObjectAsset("t_tex", "test", (Part(quad_v, np.array([[0, 1, 2], [0, 2, 3]]), mat, uv=uv),))
-    cam = Camera(frames.K_from_fov(math.radians(30), 16, 16),
-                 frames.look_at_world_from_cam_cv((0, 0, 3), np.zeros(3), up_world=(0, 1, 0)), 16, 16)
-    out = mr.render(SensorContext(asset, (cam,), LightRig((), (1.0, 1.0, 1.0)), tmp_path, 0),
-                    mr.PolarizationConfig(samples=4, depolarizing_diffuse=True))
+    cam = Camera(
+        frames.K_from_fov(math.radians(30), 16, 16),
+        frames.look_at_world_from_cam_cv((0, 0, 3), np.zeros(3), up_world=(0, 1, 0)),
+        16,
+        16,
+    )
+    out = mr.render(
+        SensorContext(asset, (cam,), LightRig((), (1.0, 1.0, 1.0)), tmp_path, 0),
+        mr.PolarizationConfig(samples=4, depolarizing_diffuse=True),
+    )
     ch = read_exr(tmp_path / out.view_files[0]["stokes"])
     r, b = ch["S0.R"], ch["S0.B"]
     assert r[:6].mean() > 5 * b[:6].mean() and b[-6:].mean() > 5 * r[-6:].mean()
     # and +x of the image is +x of the world (u grows to the right): check with a left/right texture
     tex2 = np.zeros((8, 8, 3), np.uint8)
     tex2[:, :4, 1] = 255
-    asset2 = ObjectAsset("t_tex2", "test", (Part(quad_v, np.array([[0, 1, 2], [0, 2, 3]]),
-                                                 Material("textured_diffuse", (1, 1, 1), texture_rgb=tex2), uv=uv),))
-    out2 = mr.render(SensorContext(asset2, (cam,), LightRig((), (1.0, 1.0, 1.0)), tmp_path / "lr", 0),
-                     mr.PolarizationConfig(samples=4, depolarizing_diffuse=True))
+    asset2 = ObjectAsset(
+        "t_tex2",
+        "test",
+        (
+            Part(
+                quad_v,
+                np.array([[0, 1, 2], [0, 2, 3]]),
+                Material("textured_diffuse", (1, 1, 1), texture_rgb=tex2),
+                uv=uv,
+            ),
+        ),
+    )
+    out2 = mr.render(
+        SensorContext(asset2, (cam,), LightRig((), (1.0, 1.0, 1.0)), tmp_path / "lr", 0),
+        mr.PolarizationConfig(samples=4, depolarizing_diffuse=True),
+    )
     g = read_exr(tmp_path / "lr" / out2.view_files[0]["stokes"])["S0.G"]
     assert g[:, :6].mean() > 5 * max(g[:, -6:].mean(), 1e-3)
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import require
+
 from polysense.core import dataset_format as fmt
 from polysense.core import exr_io, frames
 from polysense.generator.config import GenerateConfig, RunConfig
@@ -18,8 +19,14 @@ from polysense.generator.sources import SourceItem, file_uid
 
 pytestmark = pytest.mark.blender
 
-CFG = dict(views=3, resolution=40, samples=4, sensors=("rgb", "depth", "normal", "mask"), write_glb=True,
-           run=RunConfig(workers=0))
+CFG = dict(
+    views=3,
+    resolution=40,
+    samples=4,
+    sensors=("rgb", "depth", "normal", "mask"),
+    write_glb=True,
+    run=RunConfig(workers=0),
+)
 
 
 def _check_object(obj: Path) -> dict:
@@ -105,8 +112,10 @@ def test_same_seed_same_outputs(tmp_path):
 
     for f in files:
         for key in ("depth", "normal"):
-            assert np.array_equal(exr_io.read_exr(a / uid / f[key])["R" if key == "normal" else "Z"],
-                                  exr_io.read_exr(b / uid / f[key])["R" if key == "normal" else "Z"])
+            assert np.array_equal(
+                exr_io.read_exr(a / uid / f[key])["R" if key == "normal" else "Z"],
+                exr_io.read_exr(b / uid / f[key])["R" if key == "normal" else "Z"],
+            )
         assert (a / uid / f["mask"]).read_bytes() == (b / uid / f["mask"]).read_bytes()
         ra = np.asarray(Image.open(a / uid / f["rgb"]), dtype=float)
         rb = np.asarray(Image.open(b / uid / f["rgb"]), dtype=float)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+
 from polysense.core import dataset_format as fmt
 from polysense.core import frames
 from polysense.generator.config import GenerateConfig, RunConfig
@@ -88,11 +89,24 @@ def test_bad_assets_recorded_and_skipped(tmp_path):
     trimesh.creation.box().export(src / "good.stl")
     (src / "empty.glb").write_bytes(b"")
     (src / "trunc.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
-    (src / "nofaces.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n")
+    (src / "nofaces.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n"
+    )
     (src / "nan.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
     lst = tmp_path / "list.txt"
-    lst.write_text("\n".join(["assets/good.stl", "assets/empty.glb", "assets/trunc.glb", "assets/nofaces.ply",
-                              "assets/nan.obj", "assets/unknown.xyz", "assets/missing.stl"]))
+    lst.write_text(
+        "\n".join(
+            [
+                "assets/good.stl",
+                "assets/empty.glb",
+                "assets/trunc.glb",
+                "assets/nofaces.ply",
+                "assets/nan.obj",
+                "assets/unknown.xyz",
+                "assets/missing.stl",
+            ]
+        )
+    )
     (src / "unknown.xyz").write_text("?")
     cfg = _cfg(tmp_path, source=str(lst), count=0)
     s = run(cfg, progress=False)
@@ -108,7 +122,9 @@ def test_timeout_kills_worker_and_resume_finishes(tmp_path):
     from polysense.generator.surface_points import PointsConfig
 
     # 20M surface samples take far longer than 1.5 s: every object times out, its worker is killed.
-    slow = _cfg(tmp_path, count=2, points=PointsConfig(surface_count=20_000_000), run=RunConfig(workers=1, timeout_s=1.5))
+    slow = _cfg(
+        tmp_path, count=2, points=PointsConfig(surface_count=20_000_000), run=RunConfig(workers=1, timeout_s=1.5)
+    )
     s = run(slow, progress=False)
     assert not s.done and len(s.failed) == 2 and all("timed out" in f["error"] for f in s.failed)
     assert fmt.list_objects(slow.out) == []
@@ -143,8 +159,25 @@ def test_worker_crash_is_recorded_and_run_continues(tmp_path):
 
 def test_sigkill_and_restart_loses_nothing(tmp_path):
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "polysense.cli", "generate", "--out", str(out), "--count", "6",
-           "--views", "2", "--resolution", "16", "--sensors", "points", "--no-write-glb", "--run.workers", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "polysense.cli",
+        "generate",
+        "--out",
+        str(out),
+        "--count",
+        "6",
+        "--views",
+        "2",
+        "--resolution",
+        "16",
+        "--sensors",
+        "points",
+        "--no-write-glb",
+        "--run.workers",
+        "1",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and len(fmt.read_jsonl(out / "manifest.jsonl")) < 2:

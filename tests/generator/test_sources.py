@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+
 from polysense.core import cameras, frames
 from polysense.generator import procedural
 from polysense.generator.asset import MATERIAL_CATEGORIES
@@ -22,8 +23,10 @@ def test_procedural_family_normalized_and_seeded(family):
     assert np.isclose((hi - lo).max(), 1.0) and np.allclose((hi + lo) / 2, 0, atol=1e-9)
     assert all(np.array_equal(p.vertices_world, q.vertices_world) for p, q in zip(a.parts, b.parts))
     assert [p.material.to_json() for p in a.parts] == [p.material.to_json() for p in b.parts]
-    assert any(p.vertices_world.shape != q.vertices_world.shape or not np.allclose(p.vertices_world, q.vertices_world)
-               for p, q in zip(a.parts, c.parts)) or len(a.parts) != len(c.parts)
+    assert any(
+        p.vertices_world.shape != q.vertices_world.shape or not np.allclose(p.vertices_world, q.vertices_world)
+        for p, q in zip(a.parts, c.parts)
+    ) or len(a.parts) != len(c.parts)
     assert set(a.categories) <= set(MATERIAL_CATEGORIES)
     for p in a.parts:
         assert len(p.faces) > 0 and p.uv.shape == (len(p.vertices_world), 2)
@@ -33,7 +36,18 @@ def test_procedural_family_normalized_and_seeded(family):
 
 def test_families_cover_required_shape_properties():
     tags = {t for ts in procedural.SHAPE_TAGS.values() for t in ts}
-    for needed in ("smooth", "sharp", "convex", "concave", "genus_1", "thin_rods", "wires", "thin_shell", "multi_part", "organic"):
+    for needed in (
+        "smooth",
+        "sharp",
+        "convex",
+        "concave",
+        "genus_1",
+        "thin_rods",
+        "wires",
+        "thin_shell",
+        "multi_part",
+        "organic",
+    ):
         assert needed in tags
     assert len(procedural.FAMILIES) >= 8
 
@@ -66,7 +80,9 @@ def test_camera_samplers():
             centre = frames.project_points_cv(frames.transform_points(c.cam_from_world, np.zeros((1, 3))), c.K_px)
             assert np.allclose(centre, [[16, 12]])
         if sampler == "rings":
-            elev = [math.degrees(math.asin(c.world_from_cam[2, 3] / np.linalg.norm(c.world_from_cam[:3, 3]))) for c in cams]
+            elev = [
+                math.degrees(math.asin(c.world_from_cam[2, 3] / np.linalg.norm(c.world_from_cam[:3, 3]))) for c in cams
+            ]
             assert np.allclose(elev, 30.0)
 
 
@@ -109,7 +125,10 @@ def test_bad_assets_have_clear_errors(tmp_path):
     cases = {
         "empty": _write(tmp_path / "empty.glb", b""),
         "truncated": _write(tmp_path / "trunc.glb", good.read_bytes()[:60]),
-        "no faces": _write(tmp_path / "nofaces.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"),
+        "no faces": _write(
+            tmp_path / "nofaces.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n",
+        ),
         "nan": _write(tmp_path / "nan.obj", b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"),
         "unknown ext": _write(tmp_path / "thing.xyz", b"hello"),
         "missing": tmp_path / "does_not_exist.stl",

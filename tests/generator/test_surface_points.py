@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import normalized_asset, require
+
 from polysense.generator import surface_points as sp
 from polysense.generator.asset import ObjectAsset
 from polysense.generator.lights import LightRig

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+
 from polysense.core import dataset_format, exr_io, frames
 from polysense.core.cameras import CameraConfig, sample_cameras
 
@@ -29,8 +30,9 @@ FAMILY_MESHES = {
 }
 
 
-def render_view(mesh: trimesh.Trimesh, K_px: np.ndarray, world_from_cam: np.ndarray, width: int, height: int,
-                color_rgb: np.ndarray) -> dict[str, np.ndarray]:
+def render_view(
+    mesh: trimesh.Trimesh, K_px: np.ndarray, world_from_cam: np.ndarray, width: int, height: int, color_rgb: np.ndarray
+) -> dict[str, np.ndarray]:
     """Exact ray-cast render: rgba uint8 [H,W,4], depth_z [H,W] (+inf bg), normal_world [H,W,3], mask [H,W]."""
     rays_cam = frames.pixel_rays_cam_cv(K_px, width, height).reshape(-1, 3)  # [HW, 3], z = 1
     dirs_world = frames.transform_directions(world_from_cam, rays_cam)
@@ -60,8 +62,14 @@ def render_view(mesh: trimesh.Trimesh, K_px: np.ndarray, world_from_cam: np.ndar
     }
 
 
-def write_fake_dataset(root: str | Path, families: tuple[str, ...] = ("box", "sphere", "cylinder"),
-                       views: int = 4, size: int = 32, seed: int = 0, splits: tuple[str, ...] | None = None) -> Path:
+def write_fake_dataset(
+    root: str | Path,
+    families: tuple[str, ...] = ("box", "sphere", "cylinder"),
+    views: int = 4,
+    size: int = 32,
+    seed: int = 0,
+    splits: tuple[str, ...] | None = None,
+) -> Path:
     """Write ``len(families)`` objects x ``views`` views at ``size``^2 under ``root``; returns root."""
     from PIL import Image
 
@@ -84,15 +92,27 @@ def write_fake_dataset(root: str | Path, families: tuple[str, ...] = ("box", "sp
             exr_io.write_depth_exr(obj / "depth" / f"{name}.exr", out["depth_z"])
             exr_io.write_rgb_exr(obj / "normal" / f"{name}.exr", out["normal_world"])
             Image.fromarray(out["mask"], "L").save(obj / "mask" / f"{name}.png")
-            view_files[v] = {"rgb": f"rgb/{name}.png", "depth": f"depth/{name}.exr",
-                             "normal": f"normal/{name}.exr", "mask": f"mask/{name}.png"}
+            view_files[v] = {
+                "rgb": f"rgb/{name}.png",
+                "depth": f"depth/{name}.exr",
+                "normal": f"normal/{name}.exr",
+                "mask": f"mask/{name}.png",
+            }
         pts, face_idx = trimesh.sample.sample_surface(mesh, 2048, seed=int(rng.integers(1 << 31)))
-        np.savez(obj / "points" / "surface.npz", points_world=pts.astype(np.float32),
-                 normals_world=mesh.face_normals[face_idx].astype(np.float32))
+        np.savez(
+            obj / "points" / "surface.npz",
+            points_world=pts.astype(np.float32),
+            normals_world=mesh.face_normals[face_idx].astype(np.float32),
+        )
         mesh.export(obj / "mesh.ply")
         dataset_format.write_json_atomic(obj / "cameras.json", dataset_format.cameras_json(cams, view_files))
-        meta = {"uid": uid, "family": family, "categories": ["textureless"], "seed": seed,
-                "files": {"surface_points": "points/surface.npz", "mesh": "mesh.ply"}}
+        meta = {
+            "uid": uid,
+            "family": family,
+            "categories": ["textureless"],
+            "seed": seed,
+            "files": {"surface_points": "points/surface.npz", "mesh": "mesh.ply"},
+        }
         if splits is not None:
             meta["split"] = splits[i]
         dataset_format.write_json_atomic(obj / "meta.json", meta)

@@ -9,6 +9,7 @@ import pytest
 import torch
 from conftest import require
 from fake_dataset import write_fake_dataset
+
 from polysense.model import checkpoint as ckpt
 from polysense.model.evaluation.evaluate import EvalConfig, cli_main, held_out_objects, run_eval, view_order
 from polysense.model.network import ReconNet
@@ -87,8 +88,9 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
     (the registration error also mixes in the untrained model's arbitrary scale, so only its presence is checked)."""
     torch.manual_seed(0)
     rec = Reconstructor(model=ReconNet(preset("tiny").model))
-    cfg = EvalConfig(dataset=dataset, out=tmp_path / "ev", view_counts=(2, 4), points=2048, mesh_resolution=32,
-                     oracle_poses=True)
+    cfg = EvalConfig(
+        dataset=dataset, out=tmp_path / "ev", view_counts=(2, 4), points=2048, mesh_resolution=32, oracle_poses=True
+    )
     recs = run_eval(cfg, reconstructor=rec)["records"]
     for r in recs:
         assert r["camera"]["rotation_error_deg_mean"] < 0.01  # float32 round trip through the network output

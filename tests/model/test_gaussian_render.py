@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from polysense.core import frames
 from polysense.model.gaussians import covariances_from_scales_quats
 from polysense.model.reconstruction.gaussian_render import RenderConfig, render_gaussians, render_gaussians_reference
@@ -19,8 +20,13 @@ def _camera(width: int, height: int, f: float = 20.0) -> tuple[torch.Tensor, tor
 
 def _random_scene(n: int, seed: int):
     g = torch.Generator().manual_seed(seed)
-    means = torch.cat([torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5,
-                       1.5 + torch.rand(n, 1, generator=g, dtype=torch.float64)], 1)
+    means = torch.cat(
+        [
+            torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5,
+            1.5 + torch.rand(n, 1, generator=g, dtype=torch.float64),
+        ],
+        1,
+    )
     scales = 0.02 + 0.08 * torch.rand(n, 3, generator=g, dtype=torch.float64)
     quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=g, dtype=torch.float64), dim=-1)
     colors = torch.rand(n, 3, generator=g, dtype=torch.float64)
@@ -48,8 +54,16 @@ def test_projected_footprint_and_position():
     K = torch.tensor([[f, 0, 20.5], [0, f, 20.5], [0, 0, 1.0]], dtype=torch.float64)  # centre of pixel (20, 20)
     means = torch.tensor([[0.0, 0.0, z]], dtype=torch.float64)
     cov = torch.eye(3, dtype=torch.float64)[None] * sigma**2
-    _, acc = render_gaussians(means, cov, torch.ones(1, 3, dtype=torch.float64), torch.tensor([op], dtype=torch.float64),
-                              torch.eye(4, dtype=torch.float64), K, W, H)
+    _, acc = render_gaussians(
+        means,
+        cov,
+        torch.ones(1, 3, dtype=torch.float64),
+        torch.tensor([op], dtype=torch.float64),
+        torch.eye(4, dtype=torch.float64),
+        K,
+        W,
+        H,
+    )
     assert tuple(int(i) for i in np.unravel_index(int(acc.argmax()), acc.shape)) == (20, 20)
     assert float(acc[20, 20]) == pytest.approx(op, rel=1e-6)
     s2 = (f * sigma / z) ** 2 + RenderConfig().dilation_px2
@@ -85,8 +99,17 @@ def test_nothing_in_front_gives_background():
     means = torch.tensor([[0.0, 0.0, -2.0]], dtype=torch.float64)
     T, K = _camera(4, 4)
     bg = torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
-    rgb, acc = render_gaussians(means, torch.eye(3, dtype=torch.float64)[None], torch.ones(1, 3, dtype=torch.float64),
-                                torch.ones(1, dtype=torch.float64) * 0.9, T, K, 4, 4, bg)
+    rgb, acc = render_gaussians(
+        means,
+        torch.eye(3, dtype=torch.float64)[None],
+        torch.ones(1, 3, dtype=torch.float64),
+        torch.ones(1, dtype=torch.float64) * 0.9,
+        T,
+        K,
+        4,
+        4,
+        bg,
+    )
     assert torch.all(acc == 0) and torch.allclose(rgb, bg.expand(4, 4, 3))
 
 
@@ -98,8 +121,16 @@ def test_posed_camera_follows_the_frames_conventions():
     K = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
     uv = frames.project_points_cv(frames.transform_points(frames.invert_rigid(wfc), centre), K)[0]
     t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
-    args = (t(centre), torch.eye(3, dtype=torch.float64)[None] * 0.01**2, torch.ones(1, 3, dtype=torch.float64),
-            t([0.9]), t(wfc), t(K), 32, 24)
+    args = (
+        t(centre),
+        torch.eye(3, dtype=torch.float64)[None] * 0.01**2,
+        torch.ones(1, 3, dtype=torch.float64),
+        t([0.9]),
+        t(wfc),
+        t(K),
+        32,
+        24,
+    )
     _, acc = render_gaussians(*args)
     row, col = np.unravel_index(int(acc.argmax()), acc.shape)
     assert abs(col + 0.5 - uv[0]) <= 0.5 and abs(row + 0.5 - uv[1]) <= 0.5, (row, col, uv)
@@ -131,7 +162,9 @@ def test_gsplat_backend_matches_the_torch_renderer():
     from polysense.model.reconstruction.gaussian_render import render_gaussians_gsplat
 
     means, cov, colors, opac = _random_scene(40, 3)
-    T = torch.tensor(frames.look_at_world_from_cam_cv(np.array([0.3, -0.2, -0.5]), np.array([0.0, 0.0, 2.0]), (0.0, -1.0, 0.0)))
+    T = torch.tensor(
+        frames.look_at_world_from_cam_cv(np.array([0.3, -0.2, -0.5]), np.array([0.0, 0.0, 2.0]), (0.0, -1.0, 0.0))
+    )
     K = _camera(48, 40, f=40.0)[1]
     bg = torch.tensor([0.2, 0.3, 0.4], dtype=torch.float64)
     rgb, acc = render_gaussians(means, cov, colors, opac, T, K, 48, 40, bg)

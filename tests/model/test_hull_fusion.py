@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from polysense.core import frames
 from polysense.model.reconstruction import hull_fusion as hf
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from polysense.core import dataset_format, frames
 from polysense.core.cameras import Camera
 from polysense.model.reconstruction import known_poses as kp

@@ -1,6 +1,7 @@
 """Rotation losses: the chordal option is smooth where the geodesic angle's gradient blows up (180 deg)."""
 
 import torch
+
 from polysense.model.gaussians import quat_wxyz_to_matrix
 from polysense.model.training.losses import rotation_geodesic
 
@@ -9,7 +10,9 @@ def test_geodesic_angle_values():
     R0 = torch.eye(3)[None]
     for deg in (0.0, 30.0, 90.0, 170.0):
         a = torch.tensor(deg).deg2rad()
-        R = quat_wxyz_to_matrix(torch.stack([torch.cos(a / 2), torch.zeros(()), torch.sin(a / 2), torch.zeros(())])[None])
+        R = quat_wxyz_to_matrix(
+            torch.stack([torch.cos(a / 2), torch.zeros(()), torch.sin(a / 2), torch.zeros(())])[None]
+        )
         assert abs(float(rotation_geodesic(R, R0)) - float(a)) < 1e-3
 
 

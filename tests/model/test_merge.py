@@ -7,6 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
+
 from polysense.bench import synthetic_scene as B
 from polysense.core import frames
 from polysense.model.evaluation import metrics as M
@@ -18,7 +20,6 @@ from polysense.model.reconstruction.merge import (
     merge_gaussians,
     merge_gaussians_reference,
 )
-from scipy.spatial.transform import Rotation
 
 RES = 64
 
@@ -101,7 +102,9 @@ def test_noisy_flat_faces_coarsen_where_normals_agree(scenes):
     test; parallel normals let such a face coarsen anyway, while the bumpy sphere, whose normals turn,
     gains much less from it; and the noisy cube still ends clearly below the noisy bumpy sphere."""
     rng = np.random.default_rng(2)
-    noisy = {n: B.pixel_gaussians_from_views(scenes[n][1], [0], depth_noise_rel=0.012, rng=rng) for n in ("cube", "bumpy")}
+    noisy = {
+        n: B.pixel_gaussians_from_views(scenes[n][1], [0], depth_noise_rel=0.012, rng=rng) for n in ("cube", "bumpy")
+    }
     strict = MergeConfig(coherent_planarity_tol=0.0)
     gain = {n: len(merge_gaussians(g, strict)) / len(merge_gaussians(g)) for n, g in noisy.items()}
     assert gain["cube"] > 1.5, gain  # measured 1.76 (cube) and 1.01 (bumpy)
@@ -112,7 +115,9 @@ def test_noisy_flat_faces_coarsen_where_normals_agree(scenes):
     assert _fscore(merge_gaussians(noisy["cube"]), gt, 0.05) >= _fscore(noisy["cube"], gt, 0.05) - 0.02
 
 
-def _misregistered(views, rng: np.random.Generator, deg: float = 2.0, shift: float = 0.01, color: float = 0.08) -> GaussianSet:
+def _misregistered(
+    views, rng: np.random.Generator, deg: float = 2.0, shift: float = 0.01, color: float = 0.08
+) -> GaussianSet:
     """All views' pixel Gaussians, views >= 1 each moved by a small random rigid error (about ``deg`` degrees
     about the view's centroid, ``shift`` per axis) and brightened or darkened by ``color`` (view-dependent
     shading): what registered poses and real images give."""
@@ -123,8 +128,14 @@ def _misregistered(views, rng: np.random.Generator, deg: float = 2.0, shift: flo
         c = g.means.double().mean(0).numpy()
         means = (g.means.double().numpy() - c) @ R.T + c + shift * rng.normal(size=3)
         quats = frames.matrix_to_quat_wxyz(R[None] @ frames.quat_wxyz_to_matrix(g.quats_wxyz.double().numpy()))
-        sets.append(dataclasses.replace(g, means=torch.from_numpy(means).float(), quats_wxyz=torch.from_numpy(quats).float(),
-                                        colors_rgb=(g.colors_rgb + color * (1 if v % 2 else -1)).clamp(0, 1)))
+        sets.append(
+            dataclasses.replace(
+                g,
+                means=torch.from_numpy(means).float(),
+                quats_wxyz=torch.from_numpy(quats).float(),
+                colors_rgb=(g.colors_rgb + color * (1 if v % 2 else -1)).clamp(0, 1),
+            )
+        )
     return GaussianSet.cat(sets)
 
 
@@ -198,8 +209,9 @@ def test_fast_matches_reference_twin(scenes, cfg):
     _, views, _, queries = scenes["cube"]
     K, wfc = B.orbit_cameras(3, 32)
     v = B.raycast_views(scenes["bumpy"][0], K, wfc, 32)
-    noisy = B.pixel_gaussians_from_views(B.raycast_views(scenes["cube"][0], K, wfc, 32), depth_noise_rel=0.01,
-                                         rng=np.random.default_rng(4))  # where the noise-aware planarity decides
+    noisy = B.pixel_gaussians_from_views(
+        B.raycast_views(scenes["cube"][0], K, wfc, 32), depth_noise_rel=0.01, rng=np.random.default_rng(4)
+    )  # where the noise-aware planarity decides
     shifted = _misregistered(B.raycast_views(scenes["cube"][0], K, wfc, 32), np.random.default_rng(5))
     shifted.means[:, 0] += 3.0  # beside the others: where the cross-view rule decides
     g = GaussianSet.cat([B.pixel_gaussians_from_views(v), noisy, shifted, queries.index(torch.arange(0, 1500, 10))])
@@ -259,6 +271,7 @@ def test_empty_and_config_errors():
 
 def test_consistency_filter_matches_reference_and_drops_misplaced_views():
     import torch
+
     from polysense.model.gaussians import GaussianSet
     from polysense.model.reconstruction.merge import consistency_filter, consistency_filter_reference
 
@@ -269,8 +282,16 @@ def test_consistency_filter_matches_reference_and_drops_misplaced_views():
     means = base.clone()
     means[view == 1] = means[view == 0][: int((view == 1).sum())] + 0.001  # agrees with view 0
     means[view == 2] += 5.0  # misplaced view
-    g = GaussianSet(means, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.full((n, 3), 0.01), torch.full((n,), 0.9),
-                    torch.rand(n, 3, generator=gen), torch.ones(n), view, torch.full((n,), 0.01))
+    g = GaussianSet(
+        means,
+        torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        torch.full((n, 3), 0.01),
+        torch.full((n,), 0.9),
+        torch.rand(n, 3, generator=gen),
+        torch.ones(n),
+        view,
+        torch.full((n,), 0.01),
+    )
     fast, slow = consistency_filter(g, 2.0), consistency_filter_reference(g, 2.0)
     assert torch.equal(fast.means, slow.means)
     assert int((fast.view_index == 1).sum()) == int((view == 1).sum())  # consistent view kept

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import require
+
 from polysense.bench import synthetic_scene as B
 from polysense.core import frames
 from polysense.model.evaluation import metrics as M

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
+
 from polysense.bench import synthetic_scene as B
 from polysense.model.evaluation import metrics as M
 from polysense.model.gaussians import GaussianSet
-from scipy.spatial.transform import Rotation
 
 
 def _similarity(rng, scale=1.7):

@@ -1,6 +1,7 @@
 """Disc splatting of Gaussians into depth images (the mesh's virtual views), against its plain-loop twin."""
 
 import numpy as np
+
 from polysense.model.reconstruction.point_splat import splat_depth, splat_depth_reference
 
 

@@ -6,6 +6,7 @@ import pickle
 
 import pytest
 import torch
+
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ReconNet
 from polysense.model.training.train import preset

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from fake_dataset import write_fake_dataset
+
 from polysense.core import frames
 from polysense.model.training.data import (
     DataConfig,
@@ -20,8 +21,13 @@ from polysense.model.training.data import (
 
 @pytest.fixture(scope="module")
 def fake_root(tmp_path_factory):
-    return write_fake_dataset(tmp_path_factory.mktemp("fake"), families=("box", "sphere", "cylinder"), views=4,
-                              size=32, splits=("train", "train", "val"))
+    return write_fake_dataset(
+        tmp_path_factory.mktemp("fake"),
+        families=("box", "sphere", "cylinder"),
+        views=4,
+        size=32,
+        splits=("train", "train", "val"),
+    )
 
 
 def test_split_rules():
@@ -97,7 +103,7 @@ def test_collate_truncates_views(fake_root):
 
 def test_resize_area_matches_block_mean_reference(rng):
     img = rng.random((12, 12, 2)).astype(np.float32)
-    ref = np.array([[img[i * 3:i * 3 + 3, j * 3:j * 3 + 3].mean((0, 1)) for j in range(4)] for i in range(4)])
+    ref = np.array([[img[i * 3 : i * 3 + 3, j * 3 : j * 3 + 3].mean((0, 1)) for j in range(4)] for i in range(4)])
     np.testing.assert_allclose(resize_area(img, 4), ref, atol=1e-6)
     # the PIL box path (non-integer factor) keeps the mean
     assert abs(resize_area(img, 5).mean() - img.mean()) < 0.02

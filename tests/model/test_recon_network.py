@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from polysense.core import frames
 from polysense.model.network import (
     ModelConfig,
@@ -116,14 +117,19 @@ def test_view0_frame_outputs_are_the_own_frame_ones_moved_by_the_pose(rng):
     torch.testing.assert_close(out.points_cam0[:, 0], out.points_own[:, 0])  # view 0 is the reference frame
     # any other poses: points, normals and Gaussian rotations follow, rigidly
     T = torch.eye(4).repeat(1, 3, 1, 1)
-    T[0, 1, :3, :3] = torch.from_numpy(frames.quat_wxyz_to_matrix(np.array([0.3, 0.5, -0.2, 0.7]) / np.linalg.norm([0.3, 0.5, -0.2, 0.7])))
+    T[0, 1, :3, :3] = torch.from_numpy(
+        frames.quat_wxyz_to_matrix(np.array([0.3, 0.5, -0.2, 0.7]) / np.linalg.norm([0.3, 0.5, -0.2, 0.7]))
+    )
     T[0, 1, :3, 3] = torch.tensor([0.4, -0.1, 0.2])
     moved = with_poses(out, T)
     p_own = out.points_own[0, 1].reshape(-1, 3).double().numpy()
     expected = frames.transform_points(T[0, 1].double().numpy(), p_own)
     np.testing.assert_allclose(moved.points_cam0[0, 1].reshape(-1, 3).numpy(), expected, atol=1e-5)
-    np.testing.assert_allclose(moved.normals_cam0[0, 1].reshape(-1, 3).numpy(),
-                               out.normals_own[0, 1].reshape(-1, 3).numpy() @ T[0, 1, :3, :3].numpy().T, atol=1e-5)
+    np.testing.assert_allclose(
+        moved.normals_cam0[0, 1].reshape(-1, 3).numpy(),
+        out.normals_own[0, 1].reshape(-1, 3).numpy() @ T[0, 1, :3, :3].numpy().T,
+        atol=1e-5,
+    )
     R_g = quat_wxyz_to_matrix(moved.pixel_quats_wxyz[0, 1].reshape(-1, 4))
     R_own = quat_wxyz_to_matrix(out.pixel_quats_own_wxyz[0, 1].reshape(-1, 4))
     torch.testing.assert_close(R_g, T[0, 1, :3, :3] @ R_own, atol=1e-5, rtol=0)
@@ -165,8 +171,11 @@ def test_pixel_gaussians_are_surfels_on_the_predicted_normal(rng):
     assert not torch.allclose(out0.pixel_quats_own_wxyz, out.pixel_quats_own_wxyz)
     # the helper on random normals: a proper rotation with the normal as third column
     n = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((500, 3))).float(), dim=-1)
-    n[0], n[1], n[2] = torch.tensor([0.0, 0.0, -1.0]), torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0])  # facing the camera, away, sideways
+    n[0], n[1], n[2] = (
+        torch.tensor([0.0, 0.0, -1.0]),
+        torch.tensor([0.0, 0.0, 1.0]),
+        torch.tensor([1.0, 0.0, 0.0]),
+    )  # facing the camera, away, sideways
     Rn = quat_wxyz_to_matrix(surfel_quats_wxyz(n))
     torch.testing.assert_close(Rn[:, :, 2], n, atol=1e-5, rtol=0)
     torch.testing.assert_close(torch.linalg.det(Rn), torch.ones(500), atol=1e-5, rtol=0)
-

@@ -10,6 +10,7 @@ import pytest
 import torch
 from fake_dataset import write_fake_dataset
 from PIL import Image
+
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ReconNet
 from polysense.model.reconstruction.reconstruct import Reconstructor, cli_main, prepare_view, reconstruct_files
@@ -57,7 +58,11 @@ def test_cli_writes_valid_ply_cameras_report(setup, tmp_path, capsys):
     assert report["views"] == 3 and report["merged"] is False and report["peak_memory_mb"] > 0
     assert {"network", "load_images", "write_gaussians", "reference_view"} <= set(report["timings_s"])
     assert report["reference_view"] == ref == report["reference"]["reference_view"]
-    assert len(report["reference"]["mean_shape_distance"]) == 3 and sorted(a["view"] for a in report["alignment"]) == [0, 1, 2]
+    assert len(report["reference"]["mean_shape_distance"]) == 3 and sorted(a["view"] for a in report["alignment"]) == [
+        0,
+        1,
+        2,
+    ]
 
 
 def test_consensus_reference_equals_that_view_given_first(setup, monkeypatch):
@@ -244,8 +249,22 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
     root, path = setup
     obj = root / "fake-box-000"
     imgs = [str(obj / "rgb" / f"{i:04d}.png") for i in (2, 0, 1)]
-    rc = cli_main([*imgs, "-o", str(tmp_path / "out"), "--checkpoint", str(path), "--outputs", "gaussians", "cameras",
-                   "--poses", str(obj / "cameras.json"), "--poses-scale", "1"])
+    rc = cli_main(
+        [
+            *imgs,
+            "-o",
+            str(tmp_path / "out"),
+            "--checkpoint",
+            str(path),
+            "--outputs",
+            "gaussians",
+            "cameras",
+            "--poses",
+            str(obj / "cameras.json"),
+            "--poses-scale",
+            "1",
+        ]
+    )
     assert rc == 0
     cams, _ = dataset_format.read_cameras(obj)
     want = known_poses.relative_poses(np.stack([cams[i].world_from_cam for i in (2, 0, 1)]))
@@ -260,13 +279,16 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
     cams, files = dataset_format.read_cameras(obj)  # the same poses as nerfstudio transforms.json
     ns = dataset_format.transforms_json(cams, {i: {"rgb": str(obj / f["rgb"])} for i, f in enumerate(files)})
     dataset_format.write_json_atomic(tmp_path / "transforms.json", ns)
-    reconstruct_files(imgs, tmp_path / "auto", path, outputs=("gaussians",), poses=tmp_path / "transforms.json",
-                      pose_scale=None)
+    reconstruct_files(
+        imgs, tmp_path / "auto", path, outputs=("gaussians",), poses=tmp_path / "transforms.json", pose_scale=None
+    )
     s = json.loads((tmp_path / "auto" / "report.json").read_text())["poses"]["pose_scale"]
     assert np.isfinite(s) and s > 0
     capsys.readouterr()
-    assert cli_main([*imgs, "-o", str(tmp_path / "bad"), "--checkpoint", str(path),
-                     "--poses", str(obj / "meta.json")]) == 2
+    assert (
+        cli_main([*imgs, "-o", str(tmp_path / "bad"), "--checkpoint", str(path), "--poses", str(obj / "meta.json")])
+        == 2
+    )
     assert "meta.json: neither a polysense cameras.json" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main([*imgs, "-o", str(tmp_path / "bad"), "--poses", str(obj / "cameras.json"), "--poses-scale", "-1"])
@@ -286,14 +308,20 @@ def test_mesh_fuses_only_the_reference_depth_with_registered_poses(setup, monkey
     with torch.no_grad():  # every pixel foreground, so that each view has a surface
         model.pixel_out.bias[7] = 3.0
     seen = []
-    monkeypatch.setattr(mesh_extract, "extract_mesh", lambda depth, K, T, fg, rgb, cfg=None, completion=None: seen.append(depth) or len(depth))
+    monkeypatch.setattr(
+        mesh_extract,
+        "extract_mesh",
+        lambda depth, K, T, fg, rgb, cfg=None, completion=None: seen.append(depth) or len(depth),
+    )
     res = Reconstructor(model=model).reconstruct(imgs)
     assert not res.poses_given and res.mesh_views().sum() == 1 and res.mesh_views()[res.reference_view]
     assert result_mesh(res) == 1
     np.testing.assert_array_equal(seen[-1][0], res.depth_z[res.reference_view])
     assert res.view_trusted.sum() > 1 and result_mesh(res, registered_views=True) == int(res.view_trusted.sum())
     cams, _ = dataset_format.read_cameras(obj)
-    given = Reconstructor(model=model).reconstruct(imgs, cam0_from_cam=known_poses.relative_poses(np.stack([c.world_from_cam for c in cams])))
+    given = Reconstructor(model=model).reconstruct(
+        imgs, cam0_from_cam=known_poses.relative_poses(np.stack([c.world_from_cam for c in cams]))
+    )
     assert given.poses_given and result_mesh(given) == 3
     one = Reconstructor(model=model).reconstruct(imgs[:1])
     assert result_mesh(one) == 1

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 from fake_dataset import write_fake_dataset
+
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ReconNet
 from polysense.model.training.data import ObjectDataset, collate
@@ -21,8 +22,13 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def fake_root(tmp_path_factory):
-    return write_fake_dataset(tmp_path_factory.mktemp("fake"), families=("box", "sphere", "cylinder", "box"), views=4,
-                              size=32, splits=("train", "train", "train", "val"))
+    return write_fake_dataset(
+        tmp_path_factory.mktemp("fake"),
+        families=("box", "sphere", "cylinder", "box"),
+        views=4,
+        size=32,
+        splits=("train", "train", "train", "val"),
+    )
 
 
 def _geometric(terms) -> float:
@@ -60,12 +66,26 @@ def test_sampler_is_deterministic_and_shares_views_across_ranks():
 
 
 def test_train_writes_checkpoints_and_resumes(fake_root, tmp_path):
-    cfg = dataclasses.replace(preset("tiny"), data_roots=(str(fake_root),), run_dir=str(tmp_path / "run"), steps=4,
-                              ckpt_every=2, val_every=2, threads=1)
+    cfg = dataclasses.replace(
+        preset("tiny"),
+        data_roots=(str(fake_root),),
+        run_dir=str(tmp_path / "run"),
+        steps=4,
+        ckpt_every=2,
+        val_every=2,
+        threads=1,
+    )
     s1 = train(cfg)
     assert s1["start_step"] == 0 and s1["final_step"] == 4
     run = tmp_path / "run"
-    for name in ("model.safetensors", "model.json", "curve.csv", "curve.json", "curve.png", "last/optimizer.safetensors"):
+    for name in (
+        "model.safetensors",
+        "model.json",
+        "curve.csv",
+        "curve.json",
+        "curve.png",
+        "last/optimizer.safetensors",
+    ):
         assert (run / name).is_file(), name
     curve = json.loads((run / "curve.json").read_text())
     assert any("val_total" in r for r in curve)
@@ -78,8 +98,24 @@ def test_train_writes_checkpoints_and_resumes(fake_root, tmp_path):
 
 def test_cli_tiny_preset(fake_root, tmp_path, capsys):
     export = tmp_path / "ship" / "small.safetensors"
-    rc = cli_main(["--preset", "tiny", "--data-roots", str(fake_root), "--run-dir", str(tmp_path / "r"), "--steps", "2",
-                   "--val-every", "0", "--threads", "1", "--export", str(export)])
+    rc = cli_main(
+        [
+            "--preset",
+            "tiny",
+            "--data-roots",
+            str(fake_root),
+            "--run-dir",
+            str(tmp_path / "r"),
+            "--steps",
+            "2",
+            "--val-every",
+            "0",
+            "--threads",
+            "1",
+            "--export",
+            str(export),
+        ]
+    )
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["final_step"] == 2 and 0.0 <= summary["data_wait_fraction"] <= 1.0
@@ -95,8 +131,9 @@ def _free_port() -> int:
 def _ddp_worker(rank: int, world: int, port: int, cfg_json: str, out_dir: str) -> None:
     import os
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
-                      LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     from polysense.model.network import ModelConfig
     from polysense.model.training.data import DataConfig
@@ -104,10 +141,21 @@ def _ddp_worker(rank: int, world: int, port: int, cfg_json: str, out_dir: str) -
     from polysense.model.training.train import TrainConfig
 
     d = json.loads(cfg_json)
-    cfg = TrainConfig(**{**d, "data_roots": tuple(d["data_roots"]), "model": ModelConfig(**d["model"]),
-                         "data": DataConfig(**{**d["data"], "sensors": tuple(d["data"]["sensors"]),
-                                               "val_families": tuple(d["data"]["val_families"])}),
-                         "loss": LossConfig(**d["loss"])})
+    cfg = TrainConfig(
+        **{
+            **d,
+            "data_roots": tuple(d["data_roots"]),
+            "model": ModelConfig(**d["model"]),
+            "data": DataConfig(
+                **{
+                    **d["data"],
+                    "sensors": tuple(d["data"]["sensors"]),
+                    "val_families": tuple(d["data"]["val_families"]),
+                }
+            ),
+            "loss": LossConfig(**d["loss"]),
+        }
+    )
     summary = train(cfg)
     with open(f"{out_dir}/rank{rank}.json", "w") as f:
         json.dump(summary, f)
@@ -117,15 +165,27 @@ def _ddp_worker(rank: int, world: int, port: int, cfg_json: str, out_dir: str) -
 def test_ddp_two_gloo_processes_end_identical(fake_root, tmp_path):
     import torch.multiprocessing as mp
 
-    cfg = dataclasses.replace(preset("tiny"), data_roots=(str(fake_root),), run_dir=str(tmp_path / "ddp"), steps=2,
-                              val_every=0, ckpt_every=2, threads=1, device="cpu")
-    mp.spawn(_ddp_worker, args=(2, _free_port(), json.dumps(dataclasses.asdict(cfg)), str(tmp_path)), nprocs=2, join=True)
+    cfg = dataclasses.replace(
+        preset("tiny"),
+        data_roots=(str(fake_root),),
+        run_dir=str(tmp_path / "ddp"),
+        steps=2,
+        val_every=0,
+        ckpt_every=2,
+        threads=1,
+        device="cpu",
+    )
+    mp.spawn(
+        _ddp_worker, args=(2, _free_port(), json.dumps(dataclasses.asdict(cfg)), str(tmp_path)), nprocs=2, join=True
+    )
     r0 = json.loads((tmp_path / "rank0.json").read_text())
     r1 = json.loads((tmp_path / "rank1.json").read_text())
     assert r0["world_size"] == r1["world_size"] == 2 and r0["final_step"] == r1["final_step"] == 2
     assert r0["digest"] == r1["digest"]
     torch.manual_seed(cfg.seed)
-    assert r0["digest"] != __import__("polysense.model.training.train", fromlist=["weights_digest"]).weights_digest(ReconNet(cfg.model))
+    assert r0["digest"] != __import__("polysense.model.training.train", fromlist=["weights_digest"]).weights_digest(
+        ReconNet(cfg.model)
+    )
 
 
 def test_torchrun_command_line_two_processes(fake_root, tmp_path):
@@ -137,9 +197,31 @@ def test_torchrun_command_line_two_processes(fake_root, tmp_path):
     torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
     assert torchrun, "torchrun not found beside the Python interpreter"
     run_dir = tmp_path / "tr"
-    cmd = [torchrun, "--standalone", "--nproc-per-node", "2", "-m", "polysense.model.training.train", "--preset", "tiny",
-           "--data-roots", str(fake_root), "--run-dir", str(run_dir), "--steps", "2", "--val-every", "0",
-           "--ckpt-every", "2", "--threads", "1", "--device", "cpu", "--no-progress"]
+    cmd = [
+        torchrun,
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "polysense.model.training.train",
+        "--preset",
+        "tiny",
+        "--data-roots",
+        str(fake_root),
+        "--run-dir",
+        str(run_dir),
+        "--steps",
+        "2",
+        "--val-every",
+        "0",
+        "--ckpt-every",
+        "2",
+        "--threads",
+        "1",
+        "--device",
+        "cpu",
+        "--no-progress",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
     summary = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1])

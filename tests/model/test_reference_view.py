@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from polysense.core import frames
 from polysense.model.reconstruction import reference_view as rv
 
@@ -27,7 +28,9 @@ def _sphere(rng, n=200):
 def _orbit_view(points_world, elevation_deg, azimuth_deg, radius=2.0):
     """The points in the OpenCV frame of an orbit camera (what a single view predicts, up to scale)."""
     eye = frames.orbit_eye_world(radius, math.radians(elevation_deg), math.radians(azimuth_deg))
-    return frames.transform_points(frames.invert_rigid(frames.look_at_world_from_cam_cv(eye, np.zeros(3))), points_world)
+    return frames.transform_points(
+        frames.invert_rigid(frames.look_at_world_from_cam_cv(eye, np.zeros(3))), points_world
+    )
 
 
 def test_upright_from_cam_maps_the_world_up_axis_to_z():
@@ -53,8 +56,12 @@ def test_distance_ignores_orbit_pose_position_and_scale_but_not_shape():
 def test_fast_distance_matches_its_reference_twin():
     rng = np.random.default_rng(1)
     for trial in range(4):
-        a = rv.normalized_cloud(_box(rng, 120 + 10 * trial) + rng.normal(0, 0.02, (120 + 10 * trial, 3)),
-                                rng.uniform(0.1, 1.0, 120 + 10 * trial), 256, rng)
+        a = rv.normalized_cloud(
+            _box(rng, 120 + 10 * trial) + rng.normal(0, 0.02, (120 + 10 * trial, 3)),
+            rng.uniform(0.1, 1.0, 120 + 10 * trial),
+            256,
+            rng,
+        )
         b = rv.normalized_cloud(_orbit_view(_box(rng, 90), 5.0, 40.0 * trial), np.ones(90), 256, rng)
         assert rv.shape_distance(a, b) == pytest.approx(rv.shape_distance_reference(a, b), rel=1e-9, abs=1e-12)
 
@@ -74,8 +81,10 @@ def test_normalized_cloud_is_centred_unit_rms_and_subsampled():
 def test_medoid_rule_and_its_fallbacks():
     rng = np.random.default_rng(3)
     box = _box(rng)
-    views = [_orbit_view(box + rng.normal(0, s, box.shape), el, az) for s, el, az in ((0.06, 10, 0), (0.005, 30, 100),
-                                                                                     (0.04, 0, 200), (0.0, 20, 300))]
+    views = [
+        _orbit_view(box + rng.normal(0, s, box.shape), el, az)
+        for s, el, az in ((0.06, 10, 0), (0.005, 30, 100), (0.04, 0, 200), (0.0, 20, 300))
+    ]
     views.append(_orbit_view(_sphere(rng), 15, 50))  # one view got the shape wrong
     clouds = [rv.normalized_cloud(v, np.ones(len(v)), 256, rng) for v in views]
     D = rv.distance_matrix(clouds)

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 from fake_dataset import write_fake_dataset
+from test_silhouette import _K, _asymmetric_mesh, _view
+
 from polysense.core import frames
 from polysense.core.cameras import CameraConfig, sample_cameras
 from polysense.model import relative_azimuth as ra
 from polysense.model.reconstruction import silhouette as sil
 from polysense.model.reconstruction import view_alignment as va
-from test_silhouette import _K, _asymmetric_mesh, _view
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 TINY = ra.AzimuthConfig(width=8, crop_px=16, source_px=32)
@@ -93,8 +94,9 @@ def test_rotation_hypotheses_contain_the_generators_relative_rotation(rng):
 def test_inside_silhouette_many_matches_one_pose_at_a_time(rng):
     fg = rng.random((32, 32)) > 0.4
     pts = rng.normal(size=(200, 3)) * [0.6, 0.6, 0.8] + [0, 0, 0.5]
-    poses = np.stack([frames.look_at_world_from_cam_cv(rng.normal(size=3) * 0.3 + [0, 0, -1.5], [0, 0, 0.3])
-                      for _ in range(5)])
+    poses = np.stack(
+        [frames.look_at_world_from_cam_cv(rng.normal(size=3) * 0.3 + [0, 0, -1.5], [0, 0, 0.3]) for _ in range(5)]
+    )
     many = sil.inside_silhouette_many(pts, np.linalg.inv(poses), _K(), fg)
     for p, T in enumerate(poses):
         np.testing.assert_array_equal(many[p], sil.inside_silhouette_reference(pts, T, _K(), fg))
@@ -106,11 +108,19 @@ def test_lookat_search_places_a_view_from_its_rotation(rng):
     T_true = c0.cam_from_world @ c1.world_from_cam
     completion = frames.transform_points(c0.cam_from_world, mesh.sample(300, seed=2))
     completion += rng.normal(scale=0.02, size=completion.shape)
-    wrong = [frames.invert_rigid(c0.world_from_cam)[:3, :3] @ _view(mesh, az, 5.0)[0].world_from_cam[:3, :3]
-             for az in (40.0, 100.0, 250.0)]
-    poses, info = va.align_views(np.stack([p0, p1]), np.stack([f0, f1]).astype(float), np.repeat(np.eye(4)[None], 2, 0),
-                                 completion, rng=rng, K_px=np.stack([_K(), _K()]),
-                                 rotation_hypotheses=[[], wrong[:2] + [T_true[:3, :3]] + wrong[2:]])
+    wrong = [
+        frames.invert_rigid(c0.world_from_cam)[:3, :3] @ _view(mesh, az, 5.0)[0].world_from_cam[:3, :3]
+        for az in (40.0, 100.0, 250.0)
+    ]
+    poses, info = va.align_views(
+        np.stack([p0, p1]),
+        np.stack([f0, f1]).astype(float),
+        np.repeat(np.eye(4)[None], 2, 0),
+        completion,
+        rng=rng,
+        K_px=np.stack([_K(), _K()]),
+        rotation_hypotheses=[[], wrong[:2] + [T_true[:3, :3]] + wrong[2:]],
+    )
     assert info[1]["method"].startswith("azimuth classifier")
     assert _rot_err_deg(poses[1][:3, :3], T_true[:3, :3]) < 1e-6
     assert np.linalg.norm(poses[1][:3, 3] - T_true[:3, 3]) < 0.15, (poses[1][:3, 3], T_true[:3, 3])
@@ -172,12 +182,22 @@ def trained(tmp_path_factory):
     azimuth), validated on another box. Without augmentation, so that 15 epochs of 90 pairs must fit."""
     from polysense.model.train_azimuth import TrainAzimuthConfig, train_azimuth
 
-    root = write_fake_dataset(tmp_path_factory.mktemp("az_train"), families=("box",) * 3, views=6, size=32,
-                              splits=("train",) * 3)
+    root = write_fake_dataset(
+        tmp_path_factory.mktemp("az_train"), families=("box",) * 3, views=6, size=32, splits=("train",) * 3
+    )
     val = write_fake_dataset(tmp_path_factory.mktemp("az_val"), families=("box",), views=4, size=32, seed=1)
-    cfg = TrainAzimuthConfig(data_roots=(root,), val_root=val, out=tmp_path_factory.mktemp("az") / "az.safetensors",
-                             epochs=15, batch_size=8, lr=3e-3, max_views=6, threads=1, augment=False,
-                             model=ra.AzimuthConfig(width=16, crop_px=32, source_px=32))
+    cfg = TrainAzimuthConfig(
+        data_roots=(root,),
+        val_root=val,
+        out=tmp_path_factory.mktemp("az") / "az.safetensors",
+        epochs=15,
+        batch_size=8,
+        lr=3e-3,
+        max_views=6,
+        threads=1,
+        augment=False,
+        model=ra.AzimuthConfig(width=16, crop_px=32, source_px=32),
+    )
     return cfg, train_azimuth(cfg)
 
 
@@ -212,7 +232,9 @@ def test_reconstruct_with_the_azimuth_classifier(trained, tmp_path):
     res = rec.reconstruct([str(p) for p in images])
     assert "azimuth" in res.timings_s
     assert np.isfinite(res.output.cam0_from_cam.numpy()).all()
-    assert [r["method"] for r in rec.alignment_info] == ["reference"] + ["azimuth classifier + look-at distance search"] * 2
+    assert [r["method"] for r in rec.alignment_info] == ["reference"] + [
+        "azimuth classifier + look-at distance search"
+    ] * 2
 
 
 def test_reconstruct_cli_names_a_bad_azimuth_checkpoint(trained, tmp_path, capsys):
@@ -220,6 +242,8 @@ def test_reconstruct_cli_names_a_bad_azimuth_checkpoint(trained, tmp_path, capsy
 
     cfg, _ = trained
     img = sorted((next(p for p in cfg.data_roots[0].iterdir() if p.is_dir()) / "rgb").glob("*.png"))[0]
-    rc = cli_main([str(img), "-o", str(tmp_path / "out"), "--azimuth-checkpoint", str(tmp_path / "missing.safetensors")])
+    rc = cli_main(
+        [str(img), "-o", str(tmp_path / "out"), "--azimuth-checkpoint", str(tmp_path / "missing.safetensors")]
+    )
     assert rc == 2
     assert "missing.json" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 import numpy as np
 import trimesh
+
 from polysense.core import frames
 from polysense.core.cameras import Camera
 from polysense.generator.geometry_render import raycast_view
@@ -17,9 +18,13 @@ def _K(f: float = 1.094 * S) -> np.ndarray:
 
 def _asymmetric_mesh() -> trimesh.Trimesh:
     """A box with a long arm on one side and a post on top: no rotational symmetry about the up axis."""
-    parts = [trimesh.creation.box([0.5, 0.35, 0.3]),
-             trimesh.creation.box([0.45, 0.1, 0.1], transform=trimesh.transformations.translation_matrix([0.4, 0.1, -0.05])),
-             trimesh.creation.box([0.1, 0.1, 0.35], transform=trimesh.transformations.translation_matrix([-0.15, -0.1, 0.3]))]
+    parts = [
+        trimesh.creation.box([0.5, 0.35, 0.3]),
+        trimesh.creation.box([0.45, 0.1, 0.1], transform=trimesh.transformations.translation_matrix([0.4, 0.1, -0.05])),
+        trimesh.creation.box(
+            [0.1, 0.1, 0.35], transform=trimesh.transformations.translation_matrix([-0.15, -0.1, 0.3])
+        ),
+    ]
     return trimesh.util.concatenate(parts)
 
 
@@ -37,7 +42,9 @@ def test_inside_silhouette_matches_reference_twin(rng):
     fg = rng.random((S, S)) > 0.4
     T = frames.look_at_world_from_cam_cv([0.3, -0.2, -1.5], [0, 0, 0.2])
     pts = rng.normal(size=(300, 3)) * [0.6, 0.6, 0.8] + [0, 0, 0.5]
-    np.testing.assert_array_equal(sil.inside_silhouette(pts, T, _K(), fg), sil.inside_silhouette_reference(pts, T, _K(), fg))
+    np.testing.assert_array_equal(
+        sil.inside_silhouette(pts, T, _K(), fg), sil.inside_silhouette_reference(pts, T, _K(), fg)
+    )
 
 
 def test_carving_keeps_the_surface_and_drops_a_floater():
@@ -51,7 +58,7 @@ def test_carving_keeps_the_surface_and_drops_a_floater():
     K = np.stack([_K()] * len(views))
     keep = sil.silhouette_keep(np.concatenate([surf, floater]), T, K, fg, np.full(len(surf) + 2, -1), dilate_px=1)
     assert keep[: len(surf)].mean() > 0.99
-    assert not keep[len(surf):].any()
+    assert not keep[len(surf) :].any()
     # a point may sit outside its own view's silhouette (it is its own pixel): only the others vote
     assert sil.silhouette_keep(floater[:1], T[:1], K[:1], fg[:1], np.array([0]), dilate_px=0).all()
 

@@ -2,14 +2,19 @@
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
+
 from polysense.core import frames
 from polysense.model.reconstruction import view_alignment as va
-from scipy.spatial import cKDTree
 
 
 def _bunny_like(rng):
     m = trimesh.creation.icosphere(subdivisions=3)
-    v = m.vertices * (1 + 0.25 * np.sin(3 * m.vertices[:, :1]) + 0.15 * np.cos(5 * m.vertices[:, 1:2])) * [0.5, 0.35, 0.3]
+    v = (
+        m.vertices
+        * (1 + 0.25 * np.sin(3 * m.vertices[:, :1]) + 0.15 * np.cos(5 * m.vertices[:, 1:2]))
+        * [0.5, 0.35, 0.3]
+    )
     return trimesh.Trimesh(v, m.faces).sample(6000, seed=int(rng.integers(1 << 30)))
 
 
@@ -45,9 +50,9 @@ def test_align_views_beats_a_wrong_network_pose(rng):
     n = H * W
     pts = np.zeros((2, H, W, 3))
     pts[0].reshape(-1, 3)[:] = cam0_pts[:n]
-    pts[1].reshape(-1, 3)[:] = own1[n:2 * n]
+    pts[1].reshape(-1, 3)[:] = own1[n : 2 * n]
     fg = np.ones((2, H, W))
-    poses, info = va.align_views(pts, fg, np.repeat(np.eye(4)[None], 2, 0), cam0_pts[2 * n:], rng=rng)
+    poses, info = va.align_views(pts, fg, np.repeat(np.eye(4)[None], 2, 0), cam0_pts[2 * n :], rng=rng)
     err_rot = np.degrees(np.arccos(np.clip((np.trace(poses[1][:3, :3].T @ T1[:3, :3]) - 1) / 2, -1, 1)))
     assert err_rot < 10, (err_rot, info)
     assert info[1]["residual"] < info[1]["network_residual"]
