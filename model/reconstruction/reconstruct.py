@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from polysense.core import dataset_format, frames
 from polysense.core.cameras import Camera
 from polysense.core.image_io import composite_on_background, load_image
@@ -141,20 +142,40 @@ def prepare_view(img: ImageInput, size: int, index: int = 0, azimuth_size: int |
     left, top = (side - w) // 2, (side - h) // 2
     canvas = np.empty((side, side, 3), np.float32)
     canvas[:] = np.asarray(FIXED_BACKGROUND_RGB, np.float32)
-    canvas[top:top + h, left:left + w] = rgb
-    return PreparedView(resize_area(canvas, size), w, h, left, top, side, source,
-                        None if azimuth_size is None else resize_area(canvas, azimuth_size))
+    canvas[top : top + h, left : left + w] = rgb
+    return PreparedView(
+        resize_area(canvas, size),
+        w,
+        h,
+        left,
+        top,
+        side,
+        source,
+        None if azimuth_size is None else resize_area(canvas, azimuth_size),
+    )
 
 
 class Reconstructor:
     """Holds a loaded model; ``reconstruct(images)`` runs it, ``add_views(images)`` extends the last result."""
 
-    def __init__(self, checkpoint: str | os.PathLike | None = None, device: str | torch.device = "cpu",
-                 merge: bool = True, max_gaussians: int | None = None,
-                 model: ReconNet | None = None, align_views: bool = True, consistency_footprints: float = 1.0,
-                 carve_dilate_px: int | None = 2, align_config=None, carve_estimated_poses: bool = False,
-                 incremental: bool = False, azimuth_checkpoint: str | os.PathLike | None = None,
-                 azimuth_top_bins: int = 2, reference: str = "consensus", reference_config=None) -> None:
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike | None = None,
+        device: str | torch.device = "cpu",
+        merge: bool = True,
+        max_gaussians: int | None = None,
+        model: ReconNet | None = None,
+        align_views: bool = True,
+        consistency_footprints: float = 1.0,
+        carve_dilate_px: int | None = 2,
+        align_config=None,
+        carve_estimated_poses: bool = False,
+        incremental: bool = False,
+        azimuth_checkpoint: str | os.PathLike | None = None,
+        azimuth_top_bins: int = 2,
+        reference: str = "consensus",
+        reference_config=None,
+    ) -> None:
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
         else:
@@ -202,7 +223,9 @@ class Reconstructor:
         other: measured +0.005 F@0.05 at 8 views on data/test (0.674 against 0.669), at the cost of
         rerunning every view on each call. Registered poses only (``cam0_from_cam`` needs the joint path)."""
         if reference not in ("consensus", "first"):
-            raise ValueError(f"model/reconstruction/reconstruct.py: reference must be 'consensus' or 'first', got {reference!r}")
+            raise ValueError(
+                f"model/reconstruction/reconstruct.py: reference must be 'consensus' or 'first', got {reference!r}"
+            )
         self.reference = reference
         """Which view's frame is the output frame (joint path without given poses): "consensus" picks the view
         whose single-view reconstruction is the most self-consistent: closest to the other views' and to that of
@@ -223,8 +246,13 @@ class Reconstructor:
     def model_config(self) -> ModelConfig:
         return self.cfg
 
-    def reconstruct(self, images: Sequence[ImageInput], progress: Progress | None = None,
-                    cam0_from_cam: np.ndarray | None = None, pose_scale: float | None = 1.0) -> Result:
+    def reconstruct(
+        self,
+        images: Sequence[ImageInput],
+        progress: Progress | None = None,
+        cam0_from_cam: np.ndarray | None = None,
+        pose_scale: float | None = 1.0,
+    ) -> Result:
         """Reconstruct from these images; forgets earlier views. The output frame is the reference view's (see
         the ``reference`` attribute; the first image with ``reference="first"`` or given poses).
 
@@ -239,8 +267,13 @@ class Reconstructor:
         self._own = self._poses = self._merger = None
         return self.add_views(images, progress, cam0_from_cam, pose_scale)
 
-    def add_views(self, images: Sequence[ImageInput], progress: Progress | None = None,
-                  cam0_from_cam: np.ndarray | None = None, pose_scale: float | None = 1.0) -> Result:
+    def add_views(
+        self,
+        images: Sequence[ImageInput],
+        progress: Progress | None = None,
+        cam0_from_cam: np.ndarray | None = None,
+        pose_scale: float | None = 1.0,
+    ) -> Result:
         """Add views and return the updated reconstruction (view 0 stays the reference frame).
 
         The network attends jointly over all views, so it reruns on every view so far; merging then runs on
@@ -253,14 +286,22 @@ class Reconstructor:
         progress("load_images", 0.0)
         start = len(self.views)
         for i, img in enumerate(images):
-            self.views.append(prepare_view(img, self.cfg.image_size, start + i, None if self.azimuth_model is None
-                                           else self.azimuth_model.cfg.source_px))
+            self.views.append(
+                prepare_view(
+                    img,
+                    self.cfg.image_size,
+                    start + i,
+                    None if self.azimuth_model is None else self.azimuth_model.cfg.source_px,
+                )
+            )
             progress("load_images", (i + 1) / len(images))
         timings["load_images"] = time.perf_counter() - t0
         if self.incremental:
             if cam0_from_cam is not None:
-                raise ValueError("model/reconstruction/reconstruct.py: incremental=True registers the views; give known poses "
-                                 "to a Reconstructor with incremental=False")
+                raise ValueError(
+                    "model/reconstruction/reconstruct.py: incremental=True registers the views; give known poses "
+                    "to a Reconstructor with incremental=False"
+                )
             return self._add_incremental(start, progress, timings)
 
         order = np.arange(len(self.views))
@@ -293,8 +334,9 @@ class Reconstructor:
         cand = rv.candidate_views(np.asarray(fg_px), cfg)
 
         def merged(b: int) -> GaussianSet:
-            g, _ = self._merge(pixel_gaussian_set(single, b).detach().to("cpu"), lambda s, f: None,
-                               self.consistency_footprints, {})
+            g, _ = self._merge(
+                pixel_gaussian_set(single, b).detach().to("cpu"), lambda s, f: None, self.consistency_footprints, {}
+            )
             return g
 
         clouds, mirror = [], []
@@ -317,12 +359,22 @@ class Reconstructor:
         def rounded(a):
             return [None if not np.isfinite(x) else round(float(x), 5) for x in a]
 
-        self.reference_info = {"reference_view": r, "foreground_px": fg_px, "mean_shape_distance": rounded(mean_d),
-                               "mirror_distance": rounded(mirror_all)}
+        self.reference_info = {
+            "reference_view": r,
+            "foreground_px": fg_px,
+            "mean_shape_distance": rounded(mean_d),
+            "mirror_distance": rounded(mirror_all),
+        }
         return np.array([r] + [i for i in range(v) if i != r])
 
-    def _add_joint(self, progress: Progress, timings: dict[str, float], cam0_from_cam: np.ndarray | None,
-                   pose_scale: float | None, order: np.ndarray) -> Result:
+    def _add_joint(
+        self,
+        progress: Progress,
+        timings: dict[str, float],
+        cam0_from_cam: np.ndarray | None,
+        pose_scale: float | None,
+        order: np.ndarray,
+    ) -> Result:
         """The joint path of :meth:`add_views` on ``self.views`` in network order (input ``order[k]`` is row k)."""
         t0 = time.perf_counter()
         progress("network", 0.0)
@@ -334,14 +386,23 @@ class Reconstructor:
         if cam0_from_cam is not None:
             T = np.asarray(cam0_from_cam, np.float64)
             if T.shape != (len(self.views), 4, 4):
-                raise ValueError(f"model/reconstruction/reconstruct.py: cam0_from_cam must be [{len(self.views)}, 4, 4], got {T.shape}")
+                raise ValueError(
+                    f"model/reconstruction/reconstruct.py: cam0_from_cam must be [{len(self.views)}, 4, 4], got {T.shape}"
+                )
             t0 = time.perf_counter()
             scale, disagreement = _pose_scale(out, T) if pose_scale is None else (float(pose_scale), None)
             timings["pose_scale"] = time.perf_counter() - t0
             out = with_poses(out, torch.from_numpy(known_poses.scale_translations(T, scale))[None])
-            self.alignment_info = [{"view": i, "method": "given", "trusted": True, "pose_scale": scale,
-                                    **({"silhouette_cost": disagreement} if disagreement is not None else {})}
-                                   for i in range(len(self.views))]
+            self.alignment_info = [
+                {
+                    "view": i,
+                    "method": "given",
+                    "trusted": True,
+                    "pose_scale": scale,
+                    **({"silhouette_cost": disagreement} if disagreement is not None else {}),
+                }
+                for i in range(len(self.views))
+            ]
         elif self.align_views and len(self.views) > 1:
             t0 = time.perf_counter()
             progress("align_views", 0.0)
@@ -400,9 +461,15 @@ class Reconstructor:
         t0 = time.perf_counter()
         if v > 1 and self.align_views:  # own's poses are the identity (concat_views): the network-pose hypothesis
             prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
-            out, info = _realign_views(own, self.align_config, start=max(start, 1), fixed_poses=prev,
-                                       fixed_trusted=self._trusted(v), view_seed=0,
-                                       rotation_hypotheses=self._rotation_hypotheses(timings))
+            out, info = _realign_views(
+                own,
+                self.align_config,
+                start=max(start, 1),
+                fixed_poses=prev,
+                fixed_trusted=self._trusted(v),
+                view_seed=0,
+                rotation_hypotheses=self._rotation_hypotheses(timings),
+            )
         else:
             out, info = own, [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
         self._poses = out.cam0_from_cam[0].double().cpu().numpy()
@@ -437,8 +504,15 @@ class Reconstructor:
         progress("merge", 1.0)
         return self._result(out, gaussians, pixel_set, True, timings)
 
-    def _result(self, out: ReconOutput, gaussians: GaussianSet, pixel_set: GaussianSet, merged: bool,
-                timings: dict[str, float], order: np.ndarray | None = None) -> Result:
+    def _result(
+        self,
+        out: ReconOutput,
+        gaussians: GaussianSet,
+        pixel_set: GaussianSet,
+        merged: bool,
+        timings: dict[str, float],
+        order: np.ndarray | None = None,
+    ) -> Result:
         """The Result of ``out`` (views in network order, ``self.views`` alike); per-view fields and the
         Gaussians' view indices are put back in input order (network row k is input ``order[k]``)."""
         S = self.cfg.image_size
@@ -459,11 +533,17 @@ class Reconstructor:
         return Result(
             gaussians=gaussians if identity else _relabel_views(gaussians, order),
             pixel_gaussians=pixel_set if identity else _relabel_views(pixel_set, order),
-            cameras=cams if identity else [cams[k] for k in inv], K_model_px=back(K_model), cam0_from_cam=back(cam0_from_cam),
-            depth_z=back(depth.astype(np.float32)), fg_prob=back(out.fg_prob[0].float().cpu().numpy()),
+            cameras=cams if identity else [cams[k] for k in inv],
+            K_model_px=back(K_model),
+            cam0_from_cam=back(cam0_from_cam),
+            depth_z=back(depth.astype(np.float32)),
+            fg_prob=back(out.fg_prob[0].float().cpu().numpy()),
             normals_cam0=back(out.normals_cam0[0].float().cpu().numpy()),
             colors_rgb=back(np.stack([v.image for v in self.views]).astype(np.float32)),
-            merged=merged, timings_s=timings, output=out, view_trusted=back(self._trusted(len(self.views))),
+            merged=merged,
+            timings_s=timings,
+            output=out,
+            view_trusted=back(self._trusted(len(self.views))),
             input_order=None if identity else np.asarray(order),
             poses_given=any(rec.get("method") == "given" for rec in self.alignment_info),
         )
@@ -506,8 +586,9 @@ class Reconstructor:
         slot = np.full(v, -1)
         slot[views] = np.arange(len(views))
         src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
-        means = np.concatenate([out.points_cam0[0].double().cpu().numpy().reshape(-1, 3),
-                                out.query_means[0].double().cpu().numpy()])
+        means = np.concatenate(
+            [out.points_cam0[0].double().cpu().numpy().reshape(-1, 3), out.query_means[0].double().cpu().numpy()]
+        )
         src = np.concatenate([src, np.full(out.query_means.shape[1], -1)])
         T = out.cam0_from_cam[0].double().cpu().numpy()[views]
         _, keep, ratio = fuse_into_hull(means, src, T, model_intrinsics(out)[views], fg_all[views], self.hull_fusion)
@@ -537,8 +618,9 @@ class Reconstructor:
         keep &= silhouette_keep(g.means.double().cpu().numpy(), T, K, fg, src, dilate_px=int(self.carve_dilate_px))
         return g.index(torch.from_numpy(keep))
 
-    def _merge(self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float,
-               timings: dict[str, float]) -> tuple[GaussianSet, bool]:
+    def _merge(
+        self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float, timings: dict[str, float]
+    ) -> tuple[GaussianSet, bool]:
         """Prune + consistency filter (``timings["consistency_filter"]``), then merging (``timings["merge"]``);
         with merging off or unavailable, the pruned pixel-aligned set (all of it in ``timings["merge"]``)."""
         t0 = time.perf_counter()
@@ -551,7 +633,9 @@ class Reconstructor:
             from polysense.model.reconstruction.merge import consistency_filter, prune_gaussians
 
             mcfg = MergeConfig(max_count=self.max_gaussians)
-            pruned = prune_gaussians(pixel_set, mcfg)  # transparent background pixels first: the filter's kd-tree is the cost
+            pruned = prune_gaussians(
+                pixel_set, mcfg
+            )  # transparent background pixels first: the filter's kd-tree is the cost
             consistent = consistency_filter(pruned, consistency_footprints) if consistency_footprints > 0 else pruned
             timings["consistency_filter"] = time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -586,8 +670,15 @@ def _realign_views(out: ReconOutput, cfg=None, **incremental) -> tuple[ReconOutp
     own = out.points_own[0].double().cpu().numpy()  # [V, H, W, 3]
     cfg = cfg or AlignConfig()
     q_keep = out.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
-    T_new, info = align_views(own, out.fg_prob[0].cpu().numpy(), T_pred, out.query_means[0].double().cpu().numpy()[q_keep],
-                              cfg=cfg, K_px=model_intrinsics(out), **incremental)
+    T_new, info = align_views(
+        own,
+        out.fg_prob[0].cpu().numpy(),
+        T_pred,
+        out.query_means[0].double().cpu().numpy()[q_keep],
+        cfg=cfg,
+        K_px=model_intrinsics(out),
+        **incremental,
+    )
     return with_poses(out, torch.from_numpy(T_new)[None]), info
 
 
@@ -602,8 +693,13 @@ def _pose_scale(out: ReconOutput, cam0_from_cam: np.ndarray) -> tuple[float, flo
     fg = out.fg_prob[0].cpu().numpy() > acfg.fg_threshold
     q_keep = out.query_opacity[0].cpu().numpy() >= acfg.query_min_opacity
     reference = np.concatenate([own[0][fg[0]], out.query_means[0].double().cpu().numpy()[q_keep]])
-    return known_poses.fit_translation_scale(cam0_from_cam, [own[i][fg[i]] for i in range(len(own))], reference,
-                                             model_intrinsics(out), dilate_masks(fg, acfg.silhouette_dilate_px))
+    return known_poses.fit_translation_scale(
+        cam0_from_cam,
+        [own[i][fg[i]] for i in range(len(own))],
+        reference,
+        model_intrinsics(out),
+        dilate_masks(fg, acfg.silhouette_dilate_px),
+    )
 
 
 def result_mesh(result: Result, cfg=None, registered_views: bool = False):
@@ -614,8 +710,15 @@ def result_mesh(result: Result, cfg=None, registered_views: bool = False):
     from polysense.model.reconstruction.mesh_extract import extract_mesh
 
     t = result.mesh_views(registered_views)
-    return extract_mesh(result.depth_z[t], result.K_model_px[t], result.cam0_from_cam[t], result.fg_prob[t],
-                        result.colors_rgb[t], cfg, completion=result.gaussians)
+    return extract_mesh(
+        result.depth_z[t],
+        result.K_model_px[t],
+        result.cam0_from_cam[t],
+        result.fg_prob[t],
+        result.colors_rgb[t],
+        cfg,
+        completion=result.gaussians,
+    )
 
 
 def model_intrinsics(out: ReconOutput, item: int = 0) -> np.ndarray:
@@ -632,22 +735,37 @@ def write_ply(path: Path, g: GaussianSet) -> Path:
     n = lambda t: t.detach().cpu().double().numpy()  # noqa: E731
     quats = n(g.quats_wxyz)
     quats = quats / np.linalg.norm(quats, axis=1, keepdims=True).clip(1e-12)
-    return write_gaussian_ply(path, n(g.means), np.clip(n(g.scales), 1e-7, None), quats,
-                              np.clip(n(g.opacities), 1e-6, 1 - 1e-6), np.clip(n(g.colors_rgb), 0, 1))
+    return write_gaussian_ply(
+        path,
+        n(g.means),
+        np.clip(n(g.scales), 1e-7, None),
+        quats,
+        np.clip(n(g.opacities), 1e-6, 1 - 1e-6),
+        np.clip(n(g.colors_rgb), 0, 1),
+    )
 
 
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike,
-                      checkpoint: str | os.PathLike | None = None,
-                      outputs: Sequence[str] = ("gaussians", "mesh", "cameras"), max_gaussians: int | None = None,
-                      merge: bool = True, progress: Progress | None = None, device: str = "cpu",
-                      reconstructor: Reconstructor | None = None, watertight_mesh: bool = False,
-                      consistency_footprints: float = 1.0, poses: str | os.PathLike | None = None,
-                      pose_scale: float | None = 1.0, azimuth_checkpoint: str | os.PathLike | None = None,
-                      reference: str = "consensus") -> dict[str, str]:
+def reconstruct_files(
+    image_paths: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    checkpoint: str | os.PathLike | None = None,
+    outputs: Sequence[str] = ("gaussians", "mesh", "cameras"),
+    max_gaussians: int | None = None,
+    merge: bool = True,
+    progress: Progress | None = None,
+    device: str = "cpu",
+    reconstructor: Reconstructor | None = None,
+    watertight_mesh: bool = False,
+    consistency_footprints: float = 1.0,
+    poses: str | os.PathLike | None = None,
+    pose_scale: float | None = 1.0,
+    azimuth_checkpoint: str | os.PathLike | None = None,
+    reference: str = "consensus",
+) -> dict[str, str]:
     """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included).
 
     ``poses``: a cameras.json / transforms.json with every image's pose (model/reconstruction/known_poses.py), used instead of
@@ -656,7 +774,9 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     ``reference``: "consensus" or "first" (:class:`Reconstructor`; ignored when ``reconstructor`` is given)."""
     unknown = set(outputs) - {"gaussians", "mesh", "cameras"}
     if unknown:
-        raise ValueError(f"model/reconstruction/reconstruct.py: unknown outputs {sorted(unknown)}; expected gaussians, mesh, cameras")
+        raise ValueError(
+            f"model/reconstruction/reconstruct.py: unknown outputs {sorted(unknown)}; expected gaussians, mesh, cameras"
+        )
     progress = progress or (lambda stage, frac: None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -664,22 +784,35 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     t_all = time.perf_counter()
     t0 = time.perf_counter()
     progress("load_model", 0.0)
-    rec = reconstructor or Reconstructor(checkpoint, device=device, merge=merge, max_gaussians=max_gaussians,
-                                         azimuth_checkpoint=azimuth_checkpoint, reference=reference)
+    rec = reconstructor or Reconstructor(
+        checkpoint,
+        device=device,
+        merge=merge,
+        max_gaussians=max_gaussians,
+        azimuth_checkpoint=azimuth_checkpoint,
+        reference=reference,
+    )
     rec.merge, rec.max_gaussians, rec.consistency_footprints = merge, max_gaussians, consistency_footprints
     timings["load_model"] = time.perf_counter() - t0
     progress("load_model", 1.0)
     world_from_cam = None if poses is None else known_poses.read_world_from_cam(poses, image_paths)
-    result = rec.reconstruct([Path(p) for p in image_paths], progress,
-                             None if world_from_cam is None else known_poses.relative_poses(world_from_cam), pose_scale)
+    result = rec.reconstruct(
+        [Path(p) for p in image_paths],
+        progress,
+        None if world_from_cam is None else known_poses.relative_poses(world_from_cam),
+        pose_scale,
+    )
     timings.update(result.timings_s)
     written: dict[str, str] = {}
     report_extra: dict = {}
     if world_from_cam is not None:
-        report_extra["poses"] = {"file": str(poses), "pose_scale": rec.alignment_info[0]["pose_scale"],
-                                 "world_from_cam0": world_from_cam[0].tolist(),
-                                 "note": "outputs are in camera 0's OpenCV frame and the model's units: a point p "
-                                         "is world_from_cam0 @ (p / pose_scale) in the file's world"}
+        report_extra["poses"] = {
+            "file": str(poses),
+            "pose_scale": rec.alignment_info[0]["pose_scale"],
+            "world_from_cam0": world_from_cam[0].tolist(),
+            "note": "outputs are in camera 0's OpenCV frame and the model's units: a point p "
+            "is world_from_cam0 @ (p / pose_scale) in the file's world",
+        }
     if "gaussians" in outputs:
         t0 = time.perf_counter()
         progress("write_gaussians", 0.0)
@@ -689,11 +822,20 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     if "cameras" in outputs:
         t0 = time.perf_counter()
         files = {i: {"rgb": str(Path(p).resolve())} for i, p in enumerate(image_paths)}
-        data = dataset_format.cameras_json(result.cameras, files, extra={
-            "reference_view": result.reference_view,
-            "world": f"input camera {result.reference_view}'s OpenCV frame ("
-                     + ("given poses, translations x pose_scale" if world_from_cam is not None else "predicted cameras, pose-free")
-                     + ")"})
+        data = dataset_format.cameras_json(
+            result.cameras,
+            files,
+            extra={
+                "reference_view": result.reference_view,
+                "world": f"input camera {result.reference_view}'s OpenCV frame ("
+                + (
+                    "given poses, translations x pose_scale"
+                    if world_from_cam is not None
+                    else "predicted cameras, pose-free"
+                )
+                + ")",
+            },
+        )
         dataset_format.write_json_atomic(out_dir / "cameras.json", data)
         written["cameras"] = str(out_dir / "cameras.json")
         timings["write_cameras"] = time.perf_counter() - t0
@@ -720,16 +862,27 @@ def reconstruct_files(image_paths: Sequence[str | os.PathLike], out_dir: str | o
     timings["total"] = time.perf_counter() - t_all
     n_pix = int((result.pixel_gaussians.view_index >= 0).sum())
     report = {
-        "inputs": [str(p) for p in image_paths], "views": len(image_paths),
+        "inputs": [str(p) for p in image_paths],
+        "views": len(image_paths),
         "checkpoint": str(checkpoint or ckpt.DEFAULT_CHECKPOINT) if reconstructor is None else "<in memory>",
-        "model_image_size": rec.cfg.image_size, "device": str(rec.device), "torch_threads": torch.get_num_threads(),
-        "merged": result.merged, "timings_s": timings, "reference_view": result.reference_view,
+        "model_image_size": rec.cfg.image_size,
+        "device": str(rec.device),
+        "torch_threads": torch.get_num_threads(),
+        "merged": result.merged,
+        "timings_s": timings,
+        "reference_view": result.reference_view,
         **({"reference": rec.reference_info} if rec.reference_info else {}),
         "views_left_out": [int(i) for i in np.flatnonzero(~result.view_trusted)],
-        "alignment": [{k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()} for r in rec.alignment_info],
-        "counts": {"pixel_gaussians": n_pix, "query_gaussians": len(result.pixel_gaussians) - n_pix,
-                   "written_gaussians": len(result.gaussians)},
-        "peak_memory_mb": _peak_rss_mb(), **report_extra,
+        "alignment": [
+            {k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()} for r in rec.alignment_info
+        ],
+        "counts": {
+            "pixel_gaussians": n_pix,
+            "query_gaussians": len(result.pixel_gaussians) - n_pix,
+            "written_gaussians": len(result.gaussians),
+        },
+        "peak_memory_mb": _peak_rss_mb(),
+        **report_extra,
     }
     dataset_format.write_json_atomic(out_dir / "report.json", report)
     written["report"] = str(out_dir / "report.json")
@@ -741,30 +894,55 @@ def cli_main(argv: list[str] | None = None) -> int:
     """``polysense reconstruct IMG [IMG ...] -o OUT [--checkpoint PATH] [--poses FILE [--poses-scale S]] [--max-gaussians N]
     [--no-merge] [--progress-jsonl] [--azimuth-checkpoint PATH]``."""
     ap = argparse.ArgumentParser(prog="polysense reconstruct", description="Reconstruct 3D Gaussians from 1..N images.")
-    ap.add_argument("images", nargs="+", help="PNG / JPEG / EXR images (any order: the reference view is chosen by self-consistency "
-                    "unless --reference first)")
+    ap.add_argument(
+        "images",
+        nargs="+",
+        help="PNG / JPEG / EXR images (any order: the reference view is chosen by self-consistency "
+        "unless --reference first)",
+    )
     ap.add_argument("-o", "--out", required=True, help="output folder")
     ap.add_argument("--checkpoint", default=None, help=f"safetensors checkpoint (default {ckpt.DEFAULT_CHECKPOINT})")
     ap.add_argument("--max-gaussians", type=int, default=None, help="cap on the written Gaussian count")
     ap.add_argument("--no-merge", action="store_true", help="write the pixel-aligned Gaussians unmerged")
     ap.add_argument("--progress-jsonl", action="store_true", help="print JSON progress lines on stdout")
-    ap.add_argument("--outputs", nargs="+", default=["gaussians", "mesh", "cameras"], choices=["gaussians", "mesh", "cameras"])
+    ap.add_argument(
+        "--outputs", nargs="+", default=["gaussians", "mesh", "cameras"], choices=["gaussians", "mesh", "cameras"]
+    )
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--watertight-mesh", action="store_true", help="close the TSDF mesh (space carving fill)")
-    ap.add_argument("--poses", default=None, help="known poses of the images: a polysense cameras.json or a nerfstudio "
-                    "transforms.json (images matched by path, then file name); replaces the registration")
-    ap.add_argument("--poses-scale", default="1", help="factor on the poses' translations: 1 (default) when they are "
-                    "in the dataset's units (normalized objects, largest side 1), a number for other units, or 'auto' "
-                    "(fitted to the predicted silhouettes; measured to cost F-score, see model/reconstruction/known_poses.py)")
-    ap.add_argument("--consistency-footprints", type=float, default=1.0,
-                    help="drop Gaussians of views >= 1 farther than this many pixel footprints from view 0's and the "
-                         "query Gaussians before merging (0 keeps every view)")
-    ap.add_argument("--reference", choices=["consensus", "first"], default="consensus",
-                    help="output frame: the view whose single-view reconstruction is the most self-consistent (default; "
-                         "model/reconstruction/reference_view.py) or the first image")
-    ap.add_argument("--azimuth-checkpoint", default=None,
-                    help="a two-view relative-azimuth classifier (polysense train-azimuth; not shipped, opt-in): the "
-                         "registration searches look-at poses at its synchronized azimuths instead of free ICP")
+    ap.add_argument(
+        "--poses",
+        default=None,
+        help="known poses of the images: a polysense cameras.json or a nerfstudio "
+        "transforms.json (images matched by path, then file name); replaces the registration",
+    )
+    ap.add_argument(
+        "--poses-scale",
+        default="1",
+        help="factor on the poses' translations: 1 (default) when they are "
+        "in the dataset's units (normalized objects, largest side 1), a number for other units, or 'auto' "
+        "(fitted to the predicted silhouettes; measured to cost F-score, see model/reconstruction/known_poses.py)",
+    )
+    ap.add_argument(
+        "--consistency-footprints",
+        type=float,
+        default=1.0,
+        help="drop Gaussians of views >= 1 farther than this many pixel footprints from view 0's and the "
+        "query Gaussians before merging (0 keeps every view)",
+    )
+    ap.add_argument(
+        "--reference",
+        choices=["consensus", "first"],
+        default="consensus",
+        help="output frame: the view whose single-view reconstruction is the most self-consistent (default; "
+        "model/reconstruction/reference_view.py) or the first image",
+    )
+    ap.add_argument(
+        "--azimuth-checkpoint",
+        default=None,
+        help="a two-view relative-azimuth classifier (polysense train-azimuth; not shipped, opt-in): the "
+        "registration searches look-at poses at its synchronized azimuths instead of free ICP",
+    )
     args = ap.parse_args(argv)
     try:
         pose_scale = None if args.poses_scale == "auto" else float(args.poses_scale)
@@ -778,12 +956,22 @@ def cli_main(argv: list[str] | None = None) -> int:
             print(json.dumps({"stage": stage, "progress": round(float(frac), 4)}), flush=True)
 
     try:
-        written = reconstruct_files(args.images, args.out, args.checkpoint, tuple(args.outputs), args.max_gaussians,
-                                    merge=not args.no_merge, progress=progress, device=args.device,
-                                    watertight_mesh=args.watertight_mesh,
-                                    consistency_footprints=args.consistency_footprints, poses=args.poses,
-                                    pose_scale=pose_scale, azimuth_checkpoint=args.azimuth_checkpoint,
-                                    reference=args.reference)
+        written = reconstruct_files(
+            args.images,
+            args.out,
+            args.checkpoint,
+            tuple(args.outputs),
+            args.max_gaussians,
+            merge=not args.no_merge,
+            progress=progress,
+            device=args.device,
+            watertight_mesh=args.watertight_mesh,
+            consistency_footprints=args.consistency_footprints,
+            poses=args.poses,
+            pose_scale=pose_scale,
+            azimuth_checkpoint=args.azimuth_checkpoint,
+            reference=args.reference,
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"polysense reconstruct: error: {exc}", file=sys.stderr)
         if args.progress_jsonl:
