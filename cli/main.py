@@ -1,4 +1,4 @@
-"""The ``polysense`` command: ``generate``, ``bench``, ``train``, ``train-azimuth``, ``reconstruct``, ``eval``.
+"""The ``polysense`` command: ``generate``, ``bench``, ``train``, ``reconstruct``, ``eval``.
 
 Each subcommand lives in its own module and is imported only when used, so ``polysense generate`` never
 loads torch and ``polysense reconstruct`` never loads Blender.
@@ -13,7 +13,6 @@ SUBCOMMANDS = {
     "generate": ("polysense.cli.generate", "generate a synthetic multi-sensor dataset"),
     "bench": ("polysense.cli.bench", "run a benchmark: generator | polarization | lidar | model | merge | addon"),
     "train": ("polysense.model.training.train", "train the reconstruction model"),
-    "train-azimuth": ("polysense.model.train_azimuth", "train the two-view relative-azimuth classifier"),
     "reconstruct": ("polysense.model.reconstruction.reconstruct", "images -> gaussians.ply, mesh, cameras"),
     "eval": ("polysense.model.evaluation.evaluate", "evaluate a checkpoint on a dataset"),
 }

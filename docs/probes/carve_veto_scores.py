@@ -1,7 +1,6 @@
 """Probe: can a label-free silhouette score tell well-registered views from misregistered ones?
 
-For every data/eval object (first 8 views of eval's view order) the views are registered (optionally with the
-azimuth classifier). For each view i >= 1 it records:
+For every data/eval object (first 8 views of eval's view order) the views are registered. For each view i >= 1 it records:
 
 * ``keep0``: the share of view 0's foreground pixel points that land inside view i's predicted mask (grown by
   2 px) at the registered pose: view 0's visible surface is certainly real, so a correct pose keeps all of it;
@@ -12,7 +11,7 @@ azimuth classifier). For each view i >= 1 it records:
 
 It prints the AUC of each score for "error < 0.03" and the share of good views above score thresholds.
 
-    python docs/probes/carve_veto_scores.py data/eval [--azimuth-checkpoint out/az/az.safetensors] [--views 8]
+    python docs/probes/carve_veto_scores.py data/eval [--views 8]
 """
 
 from __future__ import annotations
@@ -41,14 +40,12 @@ def auc(score: np.ndarray, good: np.ndarray) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("dataset")
-    ap.add_argument("--azimuth-checkpoint", default=None)
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--out", default=None, help="write the per-view rows as JSON")
     args = ap.parse_args()
     rec = Reconstructor(
         None,
         reference="first",
-        azimuth_checkpoint=args.azimuth_checkpoint,
         carve_estimated_poses=True,
         consistency_footprints=0.0,
     )

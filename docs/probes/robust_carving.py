@@ -2,7 +2,7 @@
 voting on it) of the other views' silhouettes, so one misregistered view (or one mask missing a thin part)
 cannot carve away true surface on its own.
 
-    python docs/probes/robust_carving.py data/eval out/robust_carve --fraction 0.25 [--azimuth-checkpoint W]
+    python docs/probes/robust_carving.py data/eval out/robust_carve --fraction 0.25
         [--oracle-poses]
 """
 
@@ -51,7 +51,6 @@ def main() -> None:
     ap.add_argument("dataset")
     ap.add_argument("out")
     ap.add_argument("--fraction", type=float, default=0.25)
-    ap.add_argument("--azimuth-checkpoint", default=None)
     ap.add_argument("--oracle-poses", action="store_true")
     ap.add_argument("--consistency-footprints", type=float, default=0.0)
     args = ap.parse_args()
@@ -62,7 +61,6 @@ def main() -> None:
         None,
         reference="first",
         fraction=args.fraction,
-        azimuth_checkpoint=args.azimuth_checkpoint,
         carve_estimated_poses=True,
         consistency_footprints=args.consistency_footprints,
     )

@@ -82,10 +82,6 @@ class EvalConfig:
     """Registration option: views whose silhouette disagreement exceeds this are left out."""
     incremental: bool = False
     """Reconstructor option: views run through the network one at a time (constant cost per added view)."""
-    azimuth_checkpoint: Path | None = None
-    """Reconstructor option: the two-view azimuth classifier for registration (model/relative_azimuth.py)."""
-    azimuth_top_bins: int = 2
-    """Reconstructor option: azimuth bins per view searched with the classifier."""
     reference: str = "consensus"
     """Reconstructor option: the output frame's view, "consensus" (default) or "first"."""
     oracle_poses: bool = False
@@ -364,8 +360,6 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
             carve_estimated_poses=cfg.carve_estimated_poses,
             incremental=cfg.incremental,
             align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
-            azimuth_checkpoint=cfg.azimuth_checkpoint,
-            azimuth_top_bins=cfg.azimuth_top_bins,
             reference=cfg.reference,
         )
     rec = reconstructor

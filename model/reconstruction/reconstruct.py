@@ -76,7 +76,6 @@ class PreparedView:
     pad_top: int
     side: int  # padded square side in original pixels
     source: str  # file path or "<array i>"
-    azimuth_image: np.ndarray | None = None  # [A, A, 3] the same at the azimuth classifier's source size
 
 
 @dataclasses.dataclass
@@ -118,9 +117,8 @@ class Result:
         return keep
 
 
-def prepare_view(img: ImageInput, size: int, index: int = 0, azimuth_size: int | None = None) -> PreparedView:
-    """Load/composite/pad/resize one image (path, [H,W,3|4] array in [0,1], or (rgb, alpha)); with
-    ``azimuth_size`` also a copy at that size for the azimuth classifier."""
+def prepare_view(img: ImageInput, size: int, index: int = 0) -> PreparedView:
+    """Load/composite/pad/resize one image (path, [H,W,3|4] array in [0,1], or (rgb, alpha))."""
     if isinstance(img, (str, os.PathLike)):
         rgb, alpha = load_image(img)
         source = str(img)
@@ -143,16 +141,7 @@ def prepare_view(img: ImageInput, size: int, index: int = 0, azimuth_size: int |
     canvas = np.empty((side, side, 3), np.float32)
     canvas[:] = np.asarray(FIXED_BACKGROUND_RGB, np.float32)
     canvas[top : top + h, left : left + w] = rgb
-    return PreparedView(
-        resize_area(canvas, size),
-        w,
-        h,
-        left,
-        top,
-        side,
-        source,
-        None if azimuth_size is None else resize_area(canvas, azimuth_size),
-    )
+    return PreparedView(resize_area(canvas, size), w, h, left, top, side, source)
 
 
 class Reconstructor:
@@ -171,8 +160,6 @@ class Reconstructor:
         align_config=None,
         carve_estimated_poses: bool = False,
         incremental: bool = False,
-        azimuth_checkpoint: str | os.PathLike | None = None,
-        azimuth_top_bins: int = 2,
         reference: str = "consensus",
         reference_config=None,
     ) -> None:
@@ -206,15 +193,6 @@ class Reconstructor:
         """With given poses and two or more views, each view's point map is moved into the visual hull of the
         other views' predicted masks (model/reconstruction/hull_fusion.py) instead of being carved by it; None
         restores the silhouette carving (``carve_dilate_px``)."""
-        self.azimuth_model = None
-        """Two-view azimuth classifier (model/relative_azimuth.py): when loaded, registration searches look-at
-        poses with its synchronized azimuths (``azimuth_top_bins`` best bins per view) and elevations instead
-        of the orbit grid (view_alignment.lookat_search)."""
-        if azimuth_checkpoint is not None:
-            from polysense.model.relative_azimuth import load_azimuth_model
-
-            self.azimuth_model = load_azimuth_model(azimuth_checkpoint)
-        self.azimuth_top_bins = azimuth_top_bins
         self.incremental = incremental
         """Views run through the network one at a time (each a single-view input; view 0's pass gives the
         query Gaussians), so :meth:`add_views` costs only the new views: network, registration of the new
@@ -286,14 +264,7 @@ class Reconstructor:
         progress("load_images", 0.0)
         start = len(self.views)
         for i, img in enumerate(images):
-            self.views.append(
-                prepare_view(
-                    img,
-                    self.cfg.image_size,
-                    start + i,
-                    None if self.azimuth_model is None else self.azimuth_model.cfg.source_px,
-                )
-            )
+            self.views.append(prepare_view(img, self.cfg.image_size, start + i))
             progress("load_images", (i + 1) / len(images))
         timings["load_images"] = time.perf_counter() - t0
         if self.incremental:
@@ -406,8 +377,7 @@ class Reconstructor:
         elif self.align_views and len(self.views) > 1:
             t0 = time.perf_counter()
             progress("align_views", 0.0)
-            hyp = self._rotation_hypotheses(timings)
-            out, self.alignment_info = _realign_views(out, self.align_config, rotation_hypotheses=hyp)
+            out, self.alignment_info = _realign_views(out, self.align_config)
             timings["align_views"] = time.perf_counter() - t0
             progress("align_views", 1.0)
 
@@ -468,7 +438,6 @@ class Reconstructor:
                 fixed_poses=prev,
                 fixed_trusted=self._trusted(v),
                 view_seed=0,
-                rotation_hypotheses=self._rotation_hypotheses(timings),
             )
         else:
             out, info = own, [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
@@ -547,20 +516,6 @@ class Reconstructor:
             input_order=None if identity else np.asarray(order),
             poses_given=any(rec.get("method") == "given" for rec in self.alignment_info),
         )
-
-    def _rotation_hypotheses(self, timings: dict[str, float]) -> list[list[np.ndarray]] | None:
-        """Per view the azimuth classifier's cam0_from_cam rotations (synchronized over all views so far), or
-        None without a classifier; times itself as ``azimuth``."""
-        if self.azimuth_model is None or len(self.views) < 2:
-            return None
-        from polysense.model import relative_azimuth as ra
-
-        t0 = time.perf_counter()
-        rgb = torch.from_numpy(np.stack([v.azimuth_image for v in self.views])).permute(0, 3, 1, 2).float()
-        logp, sin_el = ra.pair_log_probs(self.azimuth_model, rgb)
-        hyp = ra.view_hypotheses(logp, sin_el, self.azimuth_top_bins, np.random.default_rng(0))
-        timings["azimuth"] = time.perf_counter() - t0
-        return hyp
 
     def _trusted_only(self, g: GaussianSet) -> GaussianSet:
         """``g`` without the Gaussians of views registration could not place (query Gaussians stay)."""
@@ -763,14 +718,12 @@ def reconstruct_files(
     consistency_footprints: float = 1.0,
     poses: str | os.PathLike | None = None,
     pose_scale: float | None = 1.0,
-    azimuth_checkpoint: str | os.PathLike | None = None,
     reference: str = "consensus",
 ) -> dict[str, str]:
     """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included).
 
     ``poses``: a cameras.json / transforms.json with every image's pose (model/reconstruction/known_poses.py), used instead of
-    the registration; ``pose_scale`` multiplies its translations (None: fitted). ``azimuth_checkpoint``: a
-    relative-azimuth classifier (``polysense train-azimuth``) whose rotations the registration searches.
+    the registration; ``pose_scale`` multiplies its translations (None: fitted).
     ``reference``: "consensus" or "first" (:class:`Reconstructor`; ignored when ``reconstructor`` is given)."""
     unknown = set(outputs) - {"gaussians", "mesh", "cameras"}
     if unknown:
@@ -789,7 +742,6 @@ def reconstruct_files(
         device=device,
         merge=merge,
         max_gaussians=max_gaussians,
-        azimuth_checkpoint=azimuth_checkpoint,
         reference=reference,
     )
     rec.merge, rec.max_gaussians, rec.consistency_footprints = merge, max_gaussians, consistency_footprints
@@ -892,7 +844,7 @@ def reconstruct_files(
 
 def cli_main(argv: list[str] | None = None) -> int:
     """``polysense reconstruct IMG [IMG ...] -o OUT [--checkpoint PATH] [--poses FILE [--poses-scale S]] [--max-gaussians N]
-    [--no-merge] [--progress-jsonl] [--azimuth-checkpoint PATH]``."""
+    [--no-merge] [--progress-jsonl]``."""
     ap = argparse.ArgumentParser(prog="polysense reconstruct", description="Reconstruct 3D Gaussians from 1..N images.")
     ap.add_argument(
         "images",
@@ -937,12 +889,6 @@ def cli_main(argv: list[str] | None = None) -> int:
         help="output frame: the view whose single-view reconstruction is the most self-consistent (default; "
         "model/reconstruction/reference_view.py) or the first image",
     )
-    ap.add_argument(
-        "--azimuth-checkpoint",
-        default=None,
-        help="a two-view relative-azimuth classifier (polysense train-azimuth; not shipped, opt-in): the "
-        "registration searches look-at poses at its synchronized azimuths instead of free ICP",
-    )
     args = ap.parse_args(argv)
     try:
         pose_scale = None if args.poses_scale == "auto" else float(args.poses_scale)
@@ -969,7 +915,6 @@ def cli_main(argv: list[str] | None = None) -> int:
             consistency_footprints=args.consistency_footprints,
             poses=args.poses,
             pose_scale=pose_scale,
-            azimuth_checkpoint=args.azimuth_checkpoint,
             reference=args.reference,
         )
     except (ValueError, FileNotFoundError) as exc:

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from polysense.core import frames
-from polysense.model.reconstruction.silhouette import inside_silhouette, inside_silhouette_many
+from polysense.model.reconstruction.silhouette import inside_silhouette
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,11 +56,6 @@ class AlignConfig:
     """Weight of the silhouette disagreement (a fraction in [0, 1]) against the relative ICP residual."""
     max_silhouette_cost: float = 0.35
     """Views whose best silhouette disagreement exceeds this are reported untrusted."""
-    lookat_offset: float = 0.264
-    """Look-at search (rotations given by model/relative_azimuth.py): view 0's camera distance to the object
-    centre is its median visible depth + this (measured on data/eval, docs/probes/orbit_distance_estimates.py)."""
-    lookat_distance_ratios: tuple[float, float, float] = (0.70, 1.45, 0.01)
-    """View i's distance is searched over view 0's distance x arange(start, stop + step / 2, step)."""
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -222,53 +217,6 @@ def register_view(
     }
 
 
-def lookat_search(
-    src: np.ndarray,
-    ref: np.ndarray,
-    ref_visible: np.ndarray,
-    rotations: list[np.ndarray],
-    cfg: AlignConfig,
-    rng: np.random.Generator,
-    sil: tuple,
-) -> dict:
-    """Best ``cam0_from_cam`` of one view among look-at poses: both optical axes pass through the object
-    centre, view 0 sits at its median visible depth + ``cfg.lookat_offset`` from it, view i has one of the
-    ``rotations`` (cam0_from_cam [3,3], e.g. from the azimuth classifier) and a searched distance. Scored
-    like :func:`register_view` (silhouette disagreement + trimmed residual relative to the reference's size),
-    all hypotheses at once. Same return fields as :func:`register_view`."""
-    K_i, K_0, m_i, m_0 = sil
-    d0 = float(np.median(ref_visible[:, 2])) + cfg.lookat_offset
-    few = src[rng.choice(len(src), min(cfg.coarse_points, len(src)), replace=False)]
-    ref_few = ref[rng.choice(len(ref), min(400, len(ref)), replace=False)]
-    tree, size = cKDTree(ref), float(np.sqrt(((ref - ref.mean(0)) ** 2).sum(1).mean())) + 1e-9
-    start, stop, step = cfg.lookat_distance_ratios
-    dist = d0 * np.arange(start, stop + step / 2, step)
-    R = np.repeat(np.asarray(rotations, np.float64), len(dist), 0)  # [H, 3, 3]
-    hyp = np.repeat(np.eye(4)[None], len(R), 0)
-    hyp[:, :3, :3] = R
-    hyp[:, :3, 3] = (
-        np.array([0.0, 0.0, d0]) - R[:, :, 2] * np.tile(dist, len(rotations))[:, None]
-    )  # centre on both axes
-    cost = 0.5 * (
-        (1 - inside_silhouette_many(ref_few, np.linalg.inv(hyp), K_i, m_i).mean(1))
-        + (1 - inside_silhouette_many(few, hyp, K_0, m_0).mean(1))
-    )
-    moved = np.einsum("hij,nj->hni", hyp[:, :3, :3], few) + hyp[:, None, :3, 3]
-    d = tree.query(moved.reshape(-1, 3))[0].reshape(len(hyp), -1)
-    score = cost + np.sort(d, 1)[:, : int(cfg.trim * d.shape[1])].mean(1) / size
-    j = int(np.argmin(score))
-    return {
-        "T": hyp[j],
-        "method": "azimuth classifier + look-at distance search",
-        "score": float(score[j]),
-        "residual": float(trimmed_residual(src, tree, hyp[j], cfg.trim)),
-        "silhouette_cost": float(cost[j]),
-        "network_score": float("nan"),
-        "network_residual": float("nan"),
-        "trusted": bool(cost[j] <= cfg.max_silhouette_cost),
-    }
-
-
 def align_views(
     points_own: np.ndarray,
     fg_prob: np.ndarray,
@@ -281,7 +229,6 @@ def align_views(
     fixed_poses: np.ndarray | None = None,
     fixed_trusted: np.ndarray | None = None,
     view_seed: int | None = None,
-    rotation_hypotheses: list[list[np.ndarray]] | None = None,
 ) -> tuple[np.ndarray, list[dict]]:
     """New ``cam0_from_cam`` [V,4,4] for every view (view 0 stays the identity).
 
@@ -296,9 +243,6 @@ def align_views(
     rows are returned; the fixed views get ``{"view": i, "method": "fixed"}``). ``view_seed``: view i draws its
     subsample from ``default_rng([view_seed, i])`` instead of the shared ``rng``, so registering views one
     call at a time gives the same poses as registering them in one call.
-
-    ``rotation_hypotheses`` (optional, per view; model/relative_azimuth.py): where view i's list is not empty
-    (and the silhouette term is on), :func:`lookat_search` over those rotations replaces :func:`register_view`.
     """
     cfg = cfg or AlignConfig()
     rng = rng or np.random.default_rng(0)
@@ -338,10 +282,7 @@ def align_views(
         if len(src) > cfg.max_points:
             src = src[rng_i.choice(len(src), cfg.max_points, replace=False)]
         sil = (K_px[i], K_px[0], sil_masks[i], sil_masks[0]) if use_sil else None
-        if rotation_hypotheses is not None and len(rotation_hypotheses[i]) and sil is not None and len(ref_parts[0]):
-            rec = lookat_search(src, ref, ref_parts[0], rotation_hypotheses[i], cfg, rng_i, sil)
-        else:
-            rec = register_view(src, ref, ref_parts[0], np.asarray(cam0_from_cam_pred[i], np.float64), cfg, rng_i, sil)
+        rec = register_view(src, ref, ref_parts[0], np.asarray(cam0_from_cam_pred[i], np.float64), cfg, rng_i, sil)
         poses[i] = rec.pop("T")
         info.append({"view": i, **rec})
         if rec["trusted"]:

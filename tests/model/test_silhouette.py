@@ -76,3 +76,14 @@ def test_silhouettes_register_a_view_that_shares_little_surface(rng):
     err = np.degrees(np.arccos(np.clip((np.trace(poses[1][:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
     assert err < 10, (err, info)
     assert info[1]["trusted"] and info[1]["silhouette_cost"] < 0.1
+
+
+def test_inside_silhouette_many_matches_one_pose_at_a_time(rng):
+    fg = rng.random((32, 32)) > 0.4
+    pts = rng.normal(size=(200, 3)) * [0.6, 0.6, 0.8] + [0, 0, 0.5]
+    poses = np.stack(
+        [frames.look_at_world_from_cam_cv(rng.normal(size=3) * 0.3 + [0, 0, -1.5], [0, 0, 0.3]) for _ in range(5)]
+    )
+    many = sil.inside_silhouette_many(pts, np.linalg.inv(poses), _K(), fg)
+    for p, T in enumerate(poses):
+        np.testing.assert_array_equal(many[p], sil.inside_silhouette_reference(pts, T, _K(), fg))
