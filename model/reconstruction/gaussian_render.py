@@ -1,5 +1,4 @@
-"""Differentiable 3D Gaussian splatting in pure torch, at low resolution: the renderer of the optional rendering
-loss (``LossConfig.render``, model/training/losses.py).
+"""Differentiable 3D Gaussian splatting in pure torch, at low resolution: the reference rasterizer of the project.
 
 Camera: OpenCV axes (x right, y down, z forward), ``K_px`` in pixels, pixel centres at ``(i + 0.5, j + 0.5)``
 (core/frames.py; projection through ``frames.project_points_cv``, which takes torch tensors too).
@@ -12,11 +11,7 @@ camera depth: ``C = sum_i c_i a_i prod_{j<i} (1 - a_j) + T_final * background``;
 
 This is a dense rasterizer: every Gaussian is evaluated at every pixel, O(N x H x W) memory, meant for a few
 thousand Gaussians at 32-64 px (the training loss subsamples). :func:`render_gaussians_reference` is its
-per-pixel loop twin (tests). On CUDA, :func:`render_gaussians_gsplat` draws the same model with gsplat's
-tile-based rasterizer (``pip install gsplat``; it compiles its kernels on first use), and
-:func:`select_renderer` picks between them (``LossConfig.render_backend``). gsplat differs only in its
-shortcuts: it culls beyond 3 sigma, skips per-pixel alphas below 1/255, stops once transmittance falls under
-1e-4 and clamps alpha at 0.999.
+per-pixel loop twin (tests).
 """
 
 from __future__ import annotations
@@ -140,73 +135,3 @@ def render_gaussians_reference(
             rgb[i, j] = col + T * bg
             acc[i, j] = 1.0 - T
     return rgb, acc
-
-
-def gsplat_usable(device: torch.device | str) -> bool:
-    """True when ``device`` is a CUDA device and the gsplat package imports (its kernels need CUDA)."""
-    if torch.device(device).type != "cuda":
-        return False
-    try:
-        import gsplat  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def render_gaussians_gsplat(
-    means_w: Tensor,
-    cov_w: Tensor,
-    colors: Tensor,
-    opacities: Tensor,
-    world_from_cam: Tensor,
-    K_px: Tensor,
-    width: int,
-    height: int,
-    background: Tensor | None = None,
-    cfg: RenderConfig | None = None,
-) -> tuple[Tensor, Tensor]:
-    """:func:`render_gaussians` (same arguments and outputs) through ``gsplat.rasterization`` (classic mode,
-    explicit covariances, float32, CUDA tensors only). gsplat's pixel centres are at ``(j + 0.5, i + 0.5)`` and its
-    ``eps2d`` is this module's ``dilation_px2``, so the two agree up to gsplat's culling shortcuts."""
-    from gsplat import rasterization
-
-    cfg = cfg or RenderConfig()
-    if means_w.device.type != "cuda":
-        raise ValueError(f"render_gaussians_gsplat needs CUDA tensors, got {means_w.device}; use render_gaussians")
-    f32 = {"dtype": torch.float32, "device": means_w.device}
-    cam_from_world = frames.invert_rigid(world_from_cam.to(**f32))  # gsplat's viewmat
-    bg = torch.zeros(3, **f32) if background is None else background.to(**f32)
-    rgb, alpha, _ = rasterization(
-        means_w.float(),
-        None,
-        None,
-        opacities.float(),
-        colors.float(),
-        cam_from_world[None],
-        K_px.to(**f32)[None],
-        width,
-        height,
-        near_plane=cfg.near,
-        eps2d=cfg.dilation_px2,
-        packed=False,
-        backgrounds=bg[None],
-        covars=cov_w.float(),
-        rasterize_mode="classic",
-    )
-    return rgb[0].to(means_w.dtype), alpha[0, ..., 0].to(means_w.dtype)
-
-
-def select_renderer(backend: str, device: torch.device | str):
-    """The rasterizer for ``backend``: ``"torch"`` (:func:`render_gaussians`), ``"gsplat"``
-    (:func:`render_gaussians_gsplat`; an error when it cannot run on ``device``) or ``"auto"`` (gsplat where
-    :func:`gsplat_usable`, else torch)."""
-    if backend == "torch" or (backend == "auto" and not gsplat_usable(device)):
-        return render_gaussians
-    if backend in ("gsplat", "auto"):
-        if not gsplat_usable(device):
-            raise ValueError(
-                f"render backend 'gsplat' needs a CUDA device and the gsplat package (device {device}); "
-                "use 'torch' or 'auto'"
-            )
-        return render_gaussians_gsplat
-    raise ValueError(f"unknown render backend {backend!r}: expected 'auto', 'torch' or 'gsplat'")

@@ -20,10 +20,6 @@ Terms (weights in :class:`LossConfig`):
   point of *all* the object's views (weighted by the opacity target);
 * ``scale``: log-L1 of the pixel Gaussians' in-plane sigmas to 0.7 x the GT pixel footprint (depth / focal px);
 * ``pixel_opacity``: BCE of the pixel opacity against GT coverage;
-* ``render`` (optional, weight 0 by default): the query Gaussians and a subsample of the foreground pixel
-  Gaussians (moved into view 0's frame with the GT poses) are splatted into every input view with its GT
-  camera at ``render_size`` px (model/reconstruction/gaussian_render.py: pure torch, or gsplat on CUDA); L1 of the premultiplied colour against
-  GT alpha x GT colour, plus L1 of the rendered alpha against GT alpha (both at that size).
 """
 
 from __future__ import annotations
@@ -56,16 +52,6 @@ class LossConfig:
     """Foreground pixel points per item entering the Chamfer term (random subsample)."""
     opacity_tau: float = 0.03
     """Distance (object units) at which a query Gaussian's opacity target falls to 1/e."""
-    render: float = 0.0
-    """Weight of the optional rendering loss (0 = off). On the CPU it is costly: the `cpu` preset's step took
-    1.58 s with it against 0.64 s without (batch 4, one thread each, render_size 32; docs/model_training.md)."""
-    render_size: int = 32
-    """Side (px) at which the rendering loss splats and compares (the GT images are area-downsampled)."""
-    render_pixel_gaussians: int = 1024
-    """Foreground pixel Gaussians per item drawn with the queries in the rendering loss (random subsample)."""
-    render_backend: str = "auto"
-    """Rasterizer of the rendering loss: ``torch`` (pure torch, any device), ``gsplat`` (CUDA) or ``auto`` (gsplat
-    on a CUDA device where it is installed, else torch); model/reconstruction/gaussian_render.py."""
     rotation_loss: str = "geodesic"
     """"geodesic": the angle (radians); "chordal": ||R - R*||_F^2 / 8 (smooth everywhere, no blow-up near 180 deg)."""
 
@@ -179,65 +165,8 @@ def compute_losses(
     terms["scale"] = (log_err * validf).sum() / n_valid
 
     names = ["point", "normal", "fg", "pixel_opacity", "camera", "chamfer", "query_opacity", "colour", "scale"]
-    if cfg.render > 0:
-        terms["render"] = render_loss(out, batch, pix_cam0_gt_pose, cfg, generator)
-        names.append("render")
     terms["total"] = sum(getattr(cfg, k) * terms[k] for k in names)
     return terms
-
-
-def render_loss(
-    out: ReconOutput,
-    batch: dict[str, Tensor],
-    pix_cam0_gt_pose: Tensor,
-    cfg: LossConfig,
-    generator: torch.Generator | None = None,
-) -> Tensor:
-    """The optional rendering term (module docstring): mean over items and input views."""
-    from polysense.model.gaussians import covariances_from_scales_quats
-    from polysense.model.reconstruction.gaussian_render import select_renderer
-
-    b, v, H, W = out.fg_logit.shape
-    S = cfg.render_size
-    gt_T = batch["cam0_from_cam"]
-    R_gt = gt_T[..., :3, :3]
-    fg_small = F.interpolate(batch["fg"].reshape(b * v, 1, H, W), size=(S, S), mode="area").reshape(b, v, S, S)
-    rgb_small = (
-        F.interpolate(
-            (batch["rgb"] * batch["fg"][..., None]).reshape(b * v, H, W, 3).permute(0, 3, 1, 2),
-            size=(S, S),
-            mode="area",
-        )
-        .permute(0, 2, 3, 1)
-        .reshape(b, v, S, S, 3)
-    )  # premultiplied
-    cov_own = covariances_from_scales_quats(out.pixel_scales, out.pixel_quats_own_wxyz)  # [B, V, H, W, 3, 3]
-    cov0 = R_gt[:, :, None, None] @ cov_own @ R_gt[:, :, None, None].transpose(-1, -2)
-    opac = out.pixel_opacity * out.fg_prob
-    render_gaussians = select_renderer(cfg.render_backend, out.fg_logit.device)
-    losses = []
-    for i in range(b):
-        sel = (batch["valid"][i] & (batch["fg"][i] > 0.5)).reshape(-1).nonzero().squeeze(1)
-        if len(sel) > cfg.render_pixel_gaussians:
-            sel = sel[torch.randperm(len(sel), generator=generator, device=sel.device)[: cfg.render_pixel_gaussians]]
-        means = torch.cat([out.query_means[i], pix_cam0_gt_pose[i].reshape(-1, 3)[sel]], 0)
-        cov = torch.cat(
-            [
-                covariances_from_scales_quats(out.query_scales[i], out.query_quats_wxyz[i]),
-                cov0[i].reshape(-1, 3, 3)[sel],
-            ],
-            0,
-        )
-        colors = torch.cat([out.query_rgb[i], out.pixel_rgb[i].reshape(-1, 3)[sel]], 0)
-        opacities = torch.cat([out.query_opacity[i], opac[i].reshape(-1)[sel]], 0)
-        for j in range(v):
-            K = torch.zeros(3, 3, dtype=means.dtype, device=means.device)  # GT intrinsics at the render size
-            K[0, 0] = K[1, 1] = batch["focal_frac"][i, j] * S
-            K[0, 2] = K[1, 2] = S / 2
-            K[2, 2] = 1.0
-            rgb, acc = render_gaussians(means, cov, colors, opacities, gt_T[i, j], K, S, S)  # world = view 0
-            losses.append((rgb - rgb_small[i, j]).abs().mean() + (acc - fg_small[i, j]).abs().mean())
-    return torch.stack(losses).mean()
 
 
 def own_frame_targets(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:

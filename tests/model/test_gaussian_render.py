@@ -1,4 +1,4 @@
-"""The pure-torch Gaussian rasterizer of the optional rendering loss: its loop twin, geometry, occlusion, gradients."""
+"""The pure-torch Gaussian rasterizer (the reference rasterizer): its loop twin, geometry, occlusion, gradients."""
 
 from __future__ import annotations
 
@@ -135,42 +135,3 @@ def test_posed_camera_follows_the_frames_conventions():
     row, col = np.unravel_index(int(acc.argmax()), acc.shape)
     assert abs(col + 0.5 - uv[0]) <= 0.5 and abs(row + 0.5 - uv[1]) <= 0.5, (row, col, uv)
     torch.testing.assert_close(acc, render_gaussians_reference(*args)[1], rtol=1e-9, atol=1e-12)
-
-
-def test_select_renderer_on_the_cpu():
-    from polysense.model.reconstruction.gaussian_render import gsplat_usable, select_renderer
-
-    assert not gsplat_usable("cpu")
-    assert select_renderer("auto", "cpu") is render_gaussians
-    assert select_renderer("torch", "cpu") is render_gaussians
-    with pytest.raises(ValueError, match="needs a CUDA device"):
-        select_renderer("gsplat", "cpu")
-    with pytest.raises(ValueError, match="unknown render backend 'splat'"):
-        select_renderer("splat", "cpu")
-
-
-def _gsplat_on_cuda() -> bool:
-    from polysense.model.reconstruction.gaussian_render import gsplat_usable
-
-    return torch.cuda.is_available() and gsplat_usable("cuda")
-
-
-@pytest.mark.skipif(not _gsplat_on_cuda(), reason="gsplat's kernels need CUDA and the gsplat package (CPU-only CI)")
-def test_gsplat_backend_matches_the_torch_renderer():
-    """Same scene, posed camera: gsplat against the dense torch rasterizer, up to gsplat's 3-sigma culling and
-    alpha thresholds."""
-    from polysense.model.reconstruction.gaussian_render import render_gaussians_gsplat
-
-    means, cov, colors, opac = _random_scene(40, 3)
-    T = torch.tensor(
-        frames.look_at_world_from_cam_cv(np.array([0.3, -0.2, -0.5]), np.array([0.0, 0.0, 2.0]), (0.0, -1.0, 0.0))
-    )
-    K = _camera(48, 40, f=40.0)[1]
-    bg = torch.tensor([0.2, 0.3, 0.4], dtype=torch.float64)
-    rgb, acc = render_gaussians(means, cov, colors, opac, T, K, 48, 40, bg)
-    dev = [x.float().cuda() for x in (means, cov, colors, opac, T, K, bg)]
-    rgb_g, acc_g = render_gaussians_gsplat(*dev[:6], 48, 40, dev[6])
-    assert float(acc.max()) > 0.5
-    for a, b in ((rgb_g, rgb), (acc_g, acc)):  # a half-pixel or axis convention error costs ~0.3 somewhere
-        diff = (a.cpu().double() - b).abs()
-        assert float(diff.max()) < 0.05 and float(diff.mean()) < 0.005

@@ -227,26 +227,3 @@ def test_torchrun_command_line_two_processes(fake_root, tmp_path):
     summary = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1])
     assert summary["world_size"] == 2 and summary["final_step"] == 2
     assert (run_dir / "model.safetensors").is_file()
-
-
-def test_optional_rendering_loss_trains_and_is_off_by_default(fake_root):
-    """LossConfig.render > 0 adds the splatting term (model/reconstruction/gaussian_render.py); fitting one scene lowers it
-    (measured 0.17 -> 0.07 in 150 steps); by default it is not computed at all."""
-    cfg = preset("tiny")
-    ds = ObjectDataset(fake_root, cfg.data, "train")
-    batch = collate([ds[(0, 0, 2)]])
-    torch.manual_seed(0)
-    model = ReconNet(cfg.model)
-    assert "render" not in compute_losses(model(batch["images"]), batch, cfg.loss)
-    loss_cfg = dataclasses.replace(cfg.loss, render=1.0, render_size=16, render_pixel_gaussians=256)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    first = last = None
-    for _ in range(150):
-        terms = compute_losses(model(batch["images"]), batch, loss_cfg, torch.Generator().manual_seed(0))
-        assert torch.isfinite(terms["render"])
-        opt.zero_grad()
-        terms["total"].backward()
-        opt.step()
-        first = first if first is not None else float(terms["render"])
-        last = float(terms["render"])
-    assert last < 0.6 * first, (first, last)
