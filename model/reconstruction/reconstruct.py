@@ -813,10 +813,12 @@ def reconstruct_files(
         progress("mesh", 1.0)
     timings["total"] = time.perf_counter() - t_all
     n_pix = int((result.pixel_gaussians.view_index >= 0).sum())
+    # named even with a ``reconstructor`` when given (the model worker passes both: it loaded that file)
+    checkpoint_name = str(checkpoint or (ckpt.DEFAULT_CHECKPOINT if reconstructor is None else "<in memory>"))
     report = {
         "inputs": [str(p) for p in image_paths],
         "views": len(image_paths),
-        "checkpoint": str(checkpoint or ckpt.DEFAULT_CHECKPOINT) if reconstructor is None else "<in memory>",
+        "checkpoint": checkpoint_name,
         "model_image_size": rec.cfg.image_size,
         "device": str(rec.device),
         "torch_threads": torch.get_num_threads(),

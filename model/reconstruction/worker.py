@@ -1,0 +1,240 @@
+"""A long-lived ``polysense reconstruct``: the model stays loaded and serves requests over JSON lines.
+
+    python -m polysense.model.reconstruction.worker [--checkpoint PATH] [--device cpu]
+
+The Blender add-on starts it once (addon/model_worker.py) so that only the first Reconstruct click pays for
+importing torch and loading the checkpoint. One request is one ``polysense reconstruct`` call: the same
+inputs (the keyword arguments of :func:`~polysense.model.reconstruction.reconstruct.reconstruct_files`) and
+the same files and ``report.json`` in the output folder, through the same function. What differs in
+``report.json`` is what describes the process rather than the reconstruction: ``timings_s.load_model`` is
+~0 (the model was loaded at start, or by the first request naming another checkpoint) and
+``peak_memory_mb`` is the worker's peak so far.
+
+Protocol (UTF-8, one JSON object per line):
+
+* stdout, once at start: ``{"ready": true, "pid": int, "checkpoint": str, "import_s": float, "load_s": float}``
+  (or ``{"ready": false, "error": str}`` and exit code 2 when the checkpoint does not load).
+* stdin, a request: ``{"id": int, "reconstruct": {"images": [str, ...], "out": str, "checkpoint": str | null,
+  "outputs": [...], "max_gaussians": int | null, "merge": bool, "poses": str | null, ...}}``.
+* stdout, per request: ``{"id", "stage", "progress"}`` lines as ``--progress-jsonl`` prints them, then
+  ``{"id", "done": true, "outputs": {name: path}}`` or ``{"id", "done": false, "error": str, "cancelled": bool}``.
+* stdin, ``{"id": int, "cancel": true}``: the request stops at its next progress step and answers
+  ``cancelled``; a request cancelled while queued answers without running. The worker keeps serving.
+* stdin closed (the client exited or crashed): the running request is cancelled and the worker exits.
+
+Everything else a library prints goes to stderr: file descriptor 1 is re-pointed there at start, and the
+protocol is written to a private duplicate of the original stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import IO
+
+#: ``reconstruct_files`` parameters a request may not set: the worker supplies them.
+_SUPPLIED = frozenset({"image_paths", "out_dir", "progress", "reconstructor"})
+
+
+def request_keys() -> frozenset[str]:
+    """The keys of a request: ``images``, ``out`` and every keyword of ``reconstruct_files`` the worker does
+    not supply itself (read from its signature, so the two cannot drift apart)."""
+    import inspect
+
+    from polysense.model.reconstruction.reconstruct import reconstruct_files
+
+    return frozenset({"images", "out"}) | (frozenset(inspect.signature(reconstruct_files).parameters) - _SUPPLIED)
+
+
+class Cancelled(Exception):
+    """Raised from the progress callback when the client cancels the running request."""
+
+
+class _Channel:
+    """The protocol's stdout: whole lines, flushed, from any thread."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self._stream, self._lock = stream, threading.Lock()
+
+    def send(self, obj: dict) -> None:
+        line = json.dumps(obj)
+        with self._lock:
+            self._stream.write(line + "\n")
+            self._stream.flush()
+
+
+class Worker:
+    """Holds the loaded :class:`Reconstructor` of the last (checkpoint, device, reference) used; a request
+    naming another one replaces it."""
+
+    def __init__(self, device: str = "cpu") -> None:
+        self.device = device
+        self._key: tuple | None = None
+        self._reconstructor = None
+
+    @staticmethod
+    def resolve_checkpoint(checkpoint: str | os.PathLike | None) -> str:
+        return str(Path(checkpoint or _default_checkpoint()).resolve())
+
+    def reconstructor(self, checkpoint: str, device: str, reference: str):
+        from polysense.model.reconstruction.reconstruct import Reconstructor
+
+        key = (checkpoint, device, reference)
+        if key != self._key:
+            self._reconstructor = None  # free the old model before loading the new one
+            self._reconstructor = Reconstructor(checkpoint, device=device, reference=reference)
+            self._key = key
+        return self._reconstructor
+
+    def run(self, request: dict, progress) -> dict[str, str]:
+        """One request -> ``reconstruct_files``'s ``{output name: path}``."""
+        from polysense.model.reconstruction.reconstruct import reconstruct_files
+
+        keys = request_keys()
+        unknown = set(request) - keys
+        if unknown:
+            raise ValueError(f"unknown request keys {sorted(unknown)}; expected a subset of {sorted(keys)}")
+        if not request.get("images") or not request.get("out"):
+            raise ValueError("a request needs 'images' (a non-empty list) and 'out' (a folder)")
+        kwargs = dict(request)
+        images, out = [str(p) for p in kwargs.pop("images")], kwargs.pop("out")
+        # As given (report.json names it as the CLI does); the cache key is the resolved path.
+        checkpoint = kwargs.pop("checkpoint", None)
+        given = str(checkpoint) if checkpoint else str(_default_checkpoint())
+        device = kwargs.pop("device", None) or self.device
+        reference = kwargs.pop("reference", None) or "consensus"
+        if "outputs" in kwargs:
+            kwargs["outputs"] = tuple(kwargs["outputs"])
+        rec = self.reconstructor(self.resolve_checkpoint(checkpoint), device, reference)
+        return reconstruct_files(
+            images, out, checkpoint=given, reconstructor=rec, device=device, reference=reference,
+            progress=progress, **kwargs,
+        )  # fmt: skip
+
+
+def _default_checkpoint() -> Path:
+    from polysense.model import checkpoint as ckpt
+
+    return ckpt.DEFAULT_CHECKPOINT
+
+
+class _Inbox:
+    """Reads stdin on a thread: requests go to a queue, cancels flag their request, EOF stops everything."""
+
+    def __init__(self, stream: IO[str], channel: _Channel) -> None:
+        self.requests: queue.Queue[dict | None] = queue.Queue()
+        self.closed = threading.Event()
+        self._stream, self._channel = stream, channel
+        self._cancelled: set = set()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True, name="polysense-worker-stdin")
+        self._thread.start()
+
+    def is_cancelled(self, request_id) -> bool:
+        with self._lock:
+            return self.closed.is_set() or request_id in self._cancelled
+
+    def forget(self, request_id) -> None:
+        with self._lock:
+            self._cancelled.discard(request_id)
+
+    def _read(self) -> None:
+        for line in self._stream:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                msg = json.loads(line)
+                if not isinstance(msg, dict):
+                    raise ValueError("not a JSON object")
+            except ValueError as exc:
+                self._channel.send({"id": None, "done": False, "error": f"bad request line: {exc}", "cancelled": False})
+                continue
+            if msg.get("cancel"):
+                with self._lock:
+                    self._cancelled.add(msg.get("id"))
+            else:
+                self.requests.put(msg)
+        self.closed.set()
+        self.requests.put(None)
+
+
+def serve(stdin: IO[str], channel: _Channel, worker: Worker) -> None:
+    """Answer requests until stdin closes."""
+    inbox = _Inbox(stdin, channel)
+    while True:
+        msg = inbox.requests.get()
+        if msg is None:
+            return
+        rid = msg.get("id")
+        if inbox.is_cancelled(rid):
+            inbox.forget(rid)
+            channel.send({"id": rid, "done": False, "error": "cancelled", "cancelled": True})
+            continue
+        request = msg.get("reconstruct")
+
+        def progress(stage: str, frac: float, rid=rid) -> None:
+            if inbox.is_cancelled(rid):
+                raise Cancelled("cancelled")
+            channel.send({"id": rid, "stage": stage, "progress": round(float(frac), 4)})
+
+        try:
+            if not isinstance(request, dict):
+                raise ValueError("a request is {'id': ..., 'reconstruct': {...}}")
+            written = worker.run(request, progress)
+        except Cancelled:
+            channel.send({"id": rid, "done": False, "error": "cancelled", "cancelled": True})
+        except Exception as exc:  # the worker outlives a failed request; the traceback goes to the log
+            traceback.print_exc(file=sys.stderr)
+            channel.send({"id": rid, "done": False, "error": f"{type(exc).__name__}: {exc}", "cancelled": False})
+        else:
+            channel.send({"id": rid, "done": True, "outputs": written})
+        finally:
+            inbox.forget(rid)
+
+
+def _private_stdout() -> IO[str]:
+    """A stream on the original stdout; fd 1 (and ``sys.stdout``) then point at stderr."""
+    sys.stdout.flush()
+    proto = os.fdopen(os.dup(1), "w", encoding="utf-8", buffering=1)
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    return proto
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m polysense.model.reconstruction.worker", description=__doc__.splitlines()[0]
+    )
+    ap.add_argument("--checkpoint", default=None, help="loaded at start (default: the shipped checkpoint)")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args(argv)
+    channel = _Channel(_private_stdout())
+    t0 = time.perf_counter()
+    worker = Worker(args.device)
+    try:
+        import polysense.model.reconstruction.reconstruct  # noqa: F401  (the import the CLI pays on every call)
+
+        import_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        checkpoint = worker.resolve_checkpoint(args.checkpoint)
+        worker.reconstructor(checkpoint, args.device, "consensus")
+        load_s = time.perf_counter() - t1
+    except Exception as exc:
+        traceback.print_exc(file=sys.stderr)
+        channel.send({"ready": False, "error": f"{type(exc).__name__}: {exc}"})
+        return 2
+    channel.send({"ready": True, "pid": os.getpid(), "checkpoint": checkpoint, "import_s": import_s, "load_s": load_s})
+    serve(sys.stdin, channel, worker)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
