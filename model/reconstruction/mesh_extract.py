@@ -1,4 +1,4 @@
-"""Meshes from a prediction: TSDF fusion of per-view depth (incremental), a surface from Gaussians, writers.
+"""Meshes from a prediction: TSDF fusion of per-view depth (incremental), writers.
 
 Frame: everything here is in the first view's OpenCV camera frame (the model's world, the frame of
 ``gaussians.ply``); units are the prediction's.
@@ -16,11 +16,6 @@ Frame: everything here is in the first view's OpenCV camera frame (the model's w
   them rendered from virtual views around the object (:func:`completion_cameras`,
   :mod:`polysense.model.reconstruction.point_splat`), so the unseen sides get a surface: on data/eval mesh F@0.05 from one
   view rose from 0.42 to 0.52 (9 objects; precision 0.82 -> 0.58, recall 0.29 -> 0.49).
-* :func:`extract_mesh_from_gaussians` -- a field max_i opacity_i exp(-1/2 d^T (Sigma_i + (voxel/2)^2 I)^-1 d)
-  on a grid (a max, not a sum, so it does not depend on how many Gaussians overlap: merged and pixel-aligned
-  sets give the same shell), iso-surface at ``gaussian_iso`` x the median opacity; covers query Gaussians
-  (unseen sides).
-  The surface is a thin closed shell around the Gaussians; its outer sheet is kept (largest component).
 * :func:`write_mesh` -- ``mesh.ply`` and ``mesh.glb`` with vertex colours (see its docstring for frames).
 """
 
@@ -37,7 +32,7 @@ from polysense.core import frames
 
 @dataclasses.dataclass(frozen=True)
 class MeshConfig:
-    """Parameters of TSDF fusion, Gaussian density meshing and marching cubes."""
+    """Parameters of TSDF fusion and marching cubes."""
 
     resolution: int = 48
     """Voxels along the longest side of the grid (48: voxel ~0.024 for a unit object, about the pixel footprint
@@ -53,11 +48,6 @@ class MeshConfig:
     """Fill the TSDF volume by space carving and extract a closed surface (see the module docstring)."""
     keep_largest_component: bool = True
     """Drop all but the largest connected component (always applied when ``watertight``)."""
-    gaussian_iso: float = 0.2
-    """Iso level of the Gaussian field max_i opacity_i g_i(x), relative to the median opacity; 0.2 ~ exp(-1.5),
-    the field at the +-sqrt(3) sigma edge of a Gaussian's in-plane box, so fused tiles join without holes."""
-    gaussian_max_radius_voxels: int = 12
-    """A Gaussian's field is evaluated up to 2.5 sigma, at most this many voxels from its centre."""
     completion_azimuths: int = 6
     """Virtual views of the ``completion`` Gaussians fused after the real views (``extract_mesh``): this many
     azimuth steps about view 0's up axis through the object (the input view's own direction left out), plus
@@ -324,82 +314,6 @@ def extract_mesh(
                 d, K_px[0], T, np.isfinite(d).astype(np.float32), col, weight=cfg.completion_weight, carve=False
             )
     return vol.extract()
-
-
-def gaussian_density_grid(g, cfg: MeshConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """(density [X,Y,Z], colour [X,Y,Z,3], origin [3], voxel) of a GaussianSet on a grid around its means."""
-    means = g.means.detach().double().cpu().numpy()
-    if len(means) == 0:
-        raise ValueError("mesh_extract.py: extract_mesh_from_gaussians got an empty GaussianSet")
-    cov = g.covariances().detach().double().cpu().numpy()
-    op = g.opacities.detach().double().cpu().numpy()
-    rgb = g.colors_rgb.detach().double().cpu().numpy()
-    sig_max = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, -1], 0))
-    lo, hi = np.percentile(means, 0.1, axis=0), np.percentile(means, 99.9, axis=0)
-    extent = float((hi - lo).max()) or 1e-3
-    lo, hi = lo - cfg.margin * extent, hi + cfg.margin * extent
-    voxel = (1 + 2 * cfg.margin) * extent / cfg.resolution
-    dims = tuple(int(np.ceil((h - l) / voxel)) + 1 for l, h in zip(lo, hi))
-    cov = cov + (0.5 * voxel) ** 2 * np.eye(3)
-    prec = np.linalg.inv(cov)  # [N,3,3]
-    dens = np.zeros(int(np.prod(dims)))
-    colacc = np.zeros((int(np.prod(dims)), 3))
-    wsum = np.zeros(int(np.prod(dims)))
-    radius = np.clip(
-        np.ceil(2.5 * np.sqrt(sig_max**2 + (0.5 * voxel) ** 2) / voxel), 1, cfg.gaussian_max_radius_voxels
-    ).astype(int)
-    centre_idx = np.round((means - lo) / voxel).astype(np.int64)
-    strides = np.array([dims[1] * dims[2], dims[2], 1])
-    for r in np.unique(radius):
-        ax = np.arange(-r, r + 1)
-        off = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)  # [S,3]
-        sel_all = np.nonzero(radius == r)[0]
-        chunk = max(1, 2_000_000 // len(off))
-        for s in range(0, len(sel_all), chunk):
-            sel = sel_all[s : s + chunk]
-            idx = centre_idx[sel, None, :] + off[None]  # [n,S,3]
-            pos = lo + idx * voxel
-            d = pos - means[sel, None, :]
-            m = np.einsum("nsi,nij,nsj->ns", d, prec[sel], d)
-            val = op[sel, None] * np.exp(-0.5 * m)
-            ok = ((idx >= 0) & (idx < np.array(dims))).all(-1)
-            flat = (idx * strides).sum(-1)
-            np.maximum.at(dens, flat[ok], val[ok])
-            np.add.at(wsum, flat[ok], val[ok])
-            contrib = val[..., None] * rgb[sel, None, :]
-            for c in range(3):
-                np.add.at(colacc[:, c], flat[ok], contrib[..., c][ok])
-    colour = colacc / np.maximum(wsum[:, None], 1e-12)
-    return dens.reshape(dims), colour.reshape(dims + (3,)), lo, voxel
-
-
-def extract_mesh_from_gaussians(g, cfg: MeshConfig | None = None):
-    """Closed surface through the Gaussians (module docstring) -> trimesh.Trimesh with vertex colours, in
-    the GaussianSet's frame (first-view OpenCV).
-
-    The thresholded field is a thin shell around the surface; it is closed (one binary closing), its inside
-    filled, and the mid-surface of the shell extracted as the zero level of d(inside) - d(outside) (Euclidean
-    distance transforms), so there is one sheet at the Gaussians, not two offset ones. If the shell does not
-    enclose anything (an open sheet), the shell's own outer surface is returned.
-    """
-    from scipy import ndimage
-
-    cfg = cfg or MeshConfig()
-    dens, colour, origin, voxel = gaussian_density_grid(g, cfg)
-    level = cfg.gaussian_iso * float(np.median(g.opacities.detach().double().cpu().numpy()))
-    shell = np.pad(dens >= level, 2, constant_values=False)
-    closed = ndimage.binary_closing(shell, iterations=1)
-    solid = ndimage.binary_fill_holes(closed)
-    inner = solid & ~closed
-    if inner.sum() >= 8:
-        field = ndimage.distance_transform_edt(~inner) - ndimage.distance_transform_edt(solid)  # < 0 inside
-        level_mc = 0.0
-    else:
-        field = ndimage.gaussian_filter(-np.pad(dens, 2).astype(np.float64), 0.5)
-        level_mc = -level
-    verts, faces = _marching_cubes(field.astype(np.float32), level_mc, origin - 2 * voxel, voxel)
-    colors = _trilinear(colour, (verts - origin) / voxel) if len(verts) else None
-    return _to_trimesh(verts, faces, colors, cfg.keep_largest_component)
 
 
 def write_mesh(mesh, out_dir: str | os.PathLike) -> dict[str, Path]:

@@ -9,13 +9,11 @@ from conftest import require
 from polysense.bench import synthetic_scene as B
 from polysense.core import frames
 from polysense.model.evaluation import metrics as M
-from polysense.model.gaussians import GaussianSet
 from polysense.model.reconstruction.merge import merge_gaussians
 from polysense.model.reconstruction.mesh_extract import (
     MeshConfig,
     TSDFVolume,
     extract_mesh,
-    extract_mesh_from_gaussians,
     write_mesh,
 )
 
@@ -81,21 +79,6 @@ def test_single_view_tsdf_is_in_view0_frame(scene):
     pts = B.pixel_gaussians_from_views(v, [0]).means.numpy()
     d, _ = M.nearest_distances(pts, m.vertices)
     assert np.median(d) < 0.02
-
-
-def test_mesh_from_gaussians_covers_surface(scene):
-    mesh, v, gt = scene
-    g = merge_gaussians(
-        GaussianSet.cat(
-            [
-                B.pixel_gaussians_from_views(v),
-                B.query_gaussians_from_mesh(mesh, 1500, v.world_from_cam[0], np.random.default_rng(0)),
-            ]
-        )
-    )
-    m = extract_mesh_from_gaussians(g, MeshConfig(resolution=48))
-    s = _scores(m, gt)
-    assert len(m.faces) > 0 and s["fscore@0.05"] > 0.8, s
 
 
 def test_write_mesh_frames(scene, tmp_path):
