@@ -76,8 +76,6 @@ class EvalConfig:
     """Reconstructor option: the cross-view consistency filter with registered poses (0 disables)."""
     carve_dilate_px: int | None = 2
     """Reconstructor option: silhouette carving mask growth in pixels (None disables carving)."""
-    carve_estimated_poses: bool = False
-    """Reconstructor option: carve with registered poses too (by default only with given poses)."""
     max_silhouette_cost: float = 0.35
     """Registration option: views whose silhouette disagreement exceeds this are left out."""
     incremental: bool = False
@@ -357,7 +355,6 @@ def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
             device=cfg.device,
             consistency_footprints=cfg.consistency_footprints,
             carve_dilate_px=cfg.carve_dilate_px,
-            carve_estimated_poses=cfg.carve_estimated_poses,
             incremental=cfg.incremental,
             align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
             reference=cfg.reference,

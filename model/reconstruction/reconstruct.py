@@ -158,7 +158,6 @@ class Reconstructor:
         consistency_footprints: float = 1.0,
         carve_dilate_px: int | None = 2,
         align_config=None,
-        carve_estimated_poses: bool = False,
         incremental: bool = False,
         reference: str = "consensus",
         reference_config=None,
@@ -184,11 +183,9 @@ class Reconstructor:
         """Multi-view silhouette carving before merging (model/reconstruction/silhouette.py): Gaussians that project onto the
         predicted background of another view, its mask grown by this many pixels, are dropped; so are views
         that registration could not place (``trusted`` False). None disables both. Runs with given poses
-        (``reconstruct(..., cam0_from_cam=...)``) and, if ``carve_estimated_poses``, with registered ones: with
-        the shipped model's registered poses it lowered the F-score (misregistered views carve away true
-        surface), with ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
+        (``reconstruct(..., cam0_from_cam=...)``) only: with the shipped model's registered poses it lowered the
+        F-score (misregistered views carve away true surface), with ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
         docs/fusion_sweep.sh)."""
-        self.carve_estimated_poses = carve_estimated_poses
         self.hull_fusion = HullFusionConfig()
         """With given poses and two or more views, each view's point map is moved into the visual hull of the
         other views' predicted masks (model/reconstruction/hull_fusion.py) instead of being carved by it; None
@@ -397,7 +394,7 @@ class Reconstructor:
         if fuse:
             carved = pixel_set.index(hull_keep)
         else:
-            carving = len(self.views) > 1 and self.carve_dilate_px is not None and (given or self.carve_estimated_poses)
+            carving = len(self.views) > 1 and self.carve_dilate_px is not None and given
             carved = self._carve(usable, out) if carving else usable
         timings["carve"] = time.perf_counter() - t0
         gaussians, merged = self._merge(carved, progress, 0.0 if given else self.consistency_footprints, timings)
