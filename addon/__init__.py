@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import importlib
 
-#: Submodules with bpy classes, registered in this order and unregistered in reverse.
-_MODULE_NAMES = ("preferences", "ply_operators", "reconstruct_panel")
+#: Submodules with a register/unregister pair, registered in this order and unregistered in reverse
+#: (model_worker first: unregistered last, it stops the external model process after the panel's jobs).
+_MODULE_NAMES = ("model_worker", "preferences", "ply_operators", "reconstruct_panel")
 _registered: list = []
 
 

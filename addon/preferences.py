@@ -28,12 +28,19 @@ class PolysensePreferences(bpy.types.AddonPreferences):
         description="Run the model in the external Python even when Blender's Python could import it",
         default=False,
     )
+    keep_model_loaded: bpy.props.BoolProperty(
+        name="Keep Model Loaded",
+        description="Keep the external Python running with the model loaded between reconstructions (started "
+        "on the first, stopped when the add-on is disabled or Blender quits); off: a fresh process each time",
+        default=True,
+    )
 
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "python_path")
         layout.prop(self, "default_checkpoint")
         layout.prop(self, "force_external")
+        layout.prop(self, "keep_model_loaded")
         ok, reason = reconstruct_runner.in_process_available()
         layout.label(text="Blender's Python can run the model" if ok else f"In-process model unavailable: {reason}")
 

@@ -1,16 +1,17 @@
 """The Reconstruct panel (3D View sidebar, "Polysense" tab) and its operators.
 
 ``POLYSENSE_OT_reconstruct.execute()`` is synchronous (tests, scripts, ``blender -b``). ``invoke()`` runs
-the model on a worker thread (which never touches bpy) and a modal timer drains its progress queue on the
-main thread, updates the panel's progress bar, and imports the results when done; Esc cancels.
+the model as a :class:`~.reconstruct_job.ReconstructJob` (a thread that never touches bpy) and a modal
+timer polls it on the main thread, updates the panel's progress bar, and imports the results when done;
+Esc cancels. Both paths run the same job, so a failed or cancelled run leaves no partial files.
 """
 
 from __future__ import annotations
 
+import functools
 import os
-import queue
+import shutil
 import tempfile
-import threading
 from pathlib import Path
 
 import bpy
@@ -18,6 +19,7 @@ import bpy
 from . import reconstruct_runner as runner
 from . import reconstruction_import
 from .preferences import get_preferences
+from .reconstruct_job import ReconstructJob
 
 # --- properties ---------------------------------------------------------------------------------
 
@@ -67,7 +69,7 @@ class PolysenseJobState(bpy.types.PropertyGroup):
 
 # --- job plumbing -----------------------------------------------------------------------------------
 
-_active_jobs: set[threading.Event] = set()  # cancel events of running background jobs (unregister cancels them)
+_active_jobs: set[ReconstructJob] = set()  # running background jobs (unregister cancels them)
 
 
 def _selected_outputs(settings) -> tuple[str, ...]:
@@ -103,7 +105,7 @@ def _image_paths(settings, tmp_dir: Path) -> list[str]:
 
 
 def _prepare(context):
-    """(image paths, out dir, options, python, force_external) from the panel settings and preferences."""
+    """A not yet started :class:`ReconstructJob` and its options, from the panel settings and preferences."""
     settings = context.scene.polysense
     prefs = get_preferences(context)
     out_dir = (
@@ -120,9 +122,22 @@ def _prepare(context):
         merge=settings.merge,
         poses=bpy.path.abspath(settings.poses_file) if settings.poses_file else None,
     )
-    images = _image_paths(settings, out_dir)
+    try:
+        images = runner.validate_inputs(_image_paths(settings, out_dir), options)
+    except runner.ReconstructError:
+        if not settings.output_dir:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
     python = bpy.path.abspath(prefs.python_path) if prefs and prefs.python_path else ""
-    return images, out_dir, options, python, bool(prefs and prefs.force_external)
+    run = functools.partial(_run, images, options, python, bool(prefs and prefs.force_external),
+                            bool(prefs.keep_model_loaded) if prefs else True)  # fmt: skip
+    return ReconstructJob(run, out_dir, owns_out_dir=not settings.output_dir), options
+
+
+def _run(images, options, python, force_external, keep_worker, out_dir, progress, cancel) -> dict:
+    """The job's run function (on its thread: no bpy)."""
+    return runner.run_reconstruction(images, out_dir, options, python=python, force_external=force_external,
+                                     progress=progress, cancel=cancel, keep_worker=keep_worker)  # fmt: skip
 
 
 def _import_results(context, out_dir: Path, outputs: tuple[str, ...]):
@@ -146,9 +161,8 @@ class POLYSENSE_OT_reconstruct(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     _timer = None
-    _thread = None
-    _queue = None
-    _cancel = None
+    _job = None
+    _outputs = ()
 
     @classmethod
     def poll(cls, context):
@@ -156,39 +170,37 @@ class POLYSENSE_OT_reconstruct(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            images, out_dir, options, python, force = _prepare(context)
-            runner.run_reconstruction(images, out_dir, options, python=python, force_external=force)
-            coll, note = _import_results(context, out_dir, options.outputs)
+            job, options = _prepare(context)
         except (runner.ReconstructError, ValueError, OSError) as exc:
             self.report({"ERROR"}, f"Reconstruct failed: {exc}")
             return {"CANCELLED"}
-        self.report({"WARNING" if note else "INFO"}, f"Reconstructed {len(images)} image(s) into {coll.name!r}{note}")
+        _active_jobs.add(job)
+        try:
+            state = job.start().wait()
+        finally:
+            _active_jobs.discard(job)
+        if state.phase != "done":
+            self.report({"ERROR"}, f"Reconstruct failed: {state.error or state.phase}")
+            return {"CANCELLED"}
+        try:
+            coll, note = _import_results(context, job.out_dir, options.outputs)
+        except (ValueError, OSError) as exc:
+            self.report({"ERROR"}, f"Reconstruct failed while importing: {exc}")
+            return {"CANCELLED"}
+        self.report({"WARNING" if note else "INFO"}, f"Reconstructed into {coll.name!r}{note}")
         return {"FINISHED"}
 
     def invoke(self, context, event):
         try:
-            images, out_dir, options, python, force = _prepare(context)
-            runner.validate_inputs(images, options)
+            self._job, options = _prepare(context)
         except (runner.ReconstructError, ValueError, OSError) as exc:
             self.report({"ERROR"}, f"Reconstruct failed: {exc}")
             return {"CANCELLED"}
-        self._queue, self._cancel = queue.Queue(), threading.Event()
-        self._out_dir, self._outputs = out_dir, options.outputs
-        q, cancel = self._queue, self._cancel
-
-        def work() -> None:  # worker thread: no bpy here
-            try:
-                runner.run_reconstruction(images, out_dir, options, python=python, force_external=force,
-                                          progress=lambda s, f: q.put(("progress", s, f)), cancel=cancel)  # fmt: skip
-                q.put(("done", None, 1.0))
-            except Exception as exc:  # reported on the main thread
-                q.put(("error", str(exc), 0.0))
-
+        self._outputs = options.outputs
         job = context.window_manager.polysense_job
         job.running, job.progress, job.status = True, 0.0, "Starting"
-        _active_jobs.add(cancel)
-        self._thread = threading.Thread(target=work, daemon=True, name="polysense-reconstruct")
-        self._thread.start()
+        _active_jobs.add(self._job)
+        self._job.start()
         self._timer = context.window_manager.event_timer_add(0.1, window=context.window)
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
@@ -198,7 +210,7 @@ class POLYSENSE_OT_reconstruct(bpy.types.Operator):
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
             self._timer = None
-        _active_jobs.discard(self._cancel)
+        _active_jobs.discard(self._job)
         wm.polysense_job.running = False
         wm.polysense_job.status = message
         if level:
@@ -209,32 +221,27 @@ class POLYSENSE_OT_reconstruct(bpy.types.Operator):
     def modal(self, context, event):
         job = context.window_manager.polysense_job
         if event.type == "ESC":
-            self._cancel.set()
-            job.status = "Cancelling"
+            self._job.cancel()
         if event.type != "TIMER":
             return {"RUNNING_MODAL"}
-        while True:
+        state = self._job.poll()
+        if state.phase == "running":
+            job.status = "Cancelling" if self._job.cancel_requested else (state.stage or "Starting")
+            job.progress = state.progress
+        elif state.phase == "cancelled":
+            self._finish(context, "WARNING", "Reconstruct cancelled")
+            return {"CANCELLED"}
+        elif state.phase == "failed":
+            self._finish(context, "ERROR", f"Reconstruct failed: {state.error}")
+            return {"CANCELLED"}
+        else:
             try:
-                kind, text, fraction = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if kind == "progress":
-                job.status, job.progress = text, max(0.0, min(1.0, fraction))
-            elif kind == "error":
-                cancelled = self._cancel.is_set()
-                self._finish(context, "WARNING" if cancelled else "ERROR",
-                             "Reconstruct cancelled" if cancelled else f"Reconstruct failed: {text}")  # fmt: skip
+                coll, note = _import_results(context, self._job.out_dir, self._outputs)
+            except (ValueError, OSError) as exc:
+                self._finish(context, "ERROR", f"Reconstruct failed while importing: {exc}")
                 return {"CANCELLED"}
-            elif kind == "done":
-                try:
-                    coll, note = _import_results(context, self._out_dir, self._outputs)
-                except (ValueError, OSError) as exc:
-                    self._finish(context, "ERROR", f"Reconstruct failed while importing: {exc}")
-                    return {"CANCELLED"}
-                self._finish(
-                    context, "WARNING" if note else "INFO", f"Reconstruction imported into {coll.name!r}{note}"
-                )
-                return {"FINISHED"}
+            self._finish(context, "WARNING" if note else "INFO", f"Reconstruction imported into {coll.name!r}{note}")
+            return {"FINISHED"}
         for area in context.screen.areas if context.screen else ():
             if area.type == "VIEW_3D":
                 area.tag_redraw()
@@ -376,8 +383,8 @@ def register() -> None:
 
 
 def unregister() -> None:
-    for cancel in list(_active_jobs):  # running jobs: stop their subprocess / model loop
-        cancel.set()
+    for job in list(_active_jobs):  # running jobs: stop their request / subprocess / model loop
+        job.cancel()
     _active_jobs.clear()
     del bpy.types.WindowManager.polysense_job
     del bpy.types.Scene.polysense

@@ -6,7 +6,9 @@ steps (in-process: inside the model's progress callback; subprocess: the child i
 
 External Python contract: ``python -m polysense.model.reconstruction.reconstruct IMG... -o OUT [--checkpoint P]
 [--max-gaussians N] [--no-merge] [--poses FILE] --progress-jsonl`` prints one JSON object per line,
-``{"stage": str, "progress": float}``, and finally ``{"done": true, "outputs": {...}}``.
+``{"stage": str, "progress": float}``, and finally ``{"done": true, "outputs": {...}}``. The persistent
+worker (``python -m polysense.model.reconstruction.worker``, addon/model_worker.py) speaks the same lines
+per request and is what the add-on uses by default.
 """
 
 from __future__ import annotations
@@ -220,10 +222,15 @@ def run_subprocess(
 def run_reconstruction(
     image_paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, options: ReconstructOptions,
     python: str = "", force_external: bool = False,
-    progress: ProgressFn | None = None, cancel: threading.Event | None = None,
+    progress: ProgressFn | None = None, cancel: threading.Event | None = None, keep_worker: bool = True,
 ) -> dict:  # fmt: skip
-    """Validate inputs, then run in-process when possible (unless forced) or in ``python``."""
+    """Validate inputs, then run in-process when possible (unless forced) or in ``python``: in the add-on's
+    persistent model worker (addon/model_worker.py) with ``keep_worker``, else a one-shot subprocess."""
     images = validate_inputs(image_paths, options)
     if not force_external and in_process_available()[0]:
         return run_in_process(images, out_dir, options, progress, cancel)
+    if keep_worker:
+        from . import model_worker  # imports this module: loaded here, not at the top
+
+        return model_worker.shared_worker(python).reconstruct(images, out_dir, options, progress, cancel)
     return run_subprocess(python, images, out_dir, options, progress, cancel)
