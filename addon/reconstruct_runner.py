@@ -4,7 +4,7 @@ No bpy here: this runs on a worker thread (``invoke``) or inline (``execute``). 
 ``progress(stage: str, fraction: float)`` callback; ``cancel`` is a ``threading.Event`` checked between
 steps (in-process: inside the model's progress callback; subprocess: the child is terminated).
 
-External Python contract: ``python -m polysense.model.reconstruction.reconstruct IMG... -o OUT [--checkpoint P]
+External Python contract: ``python -m polysense.cli reconstruct IMG... -o OUT [--checkpoint P]
 [--max-gaussians N] [--no-merge] [--poses FILE] --progress-jsonl`` prints one JSON object per line,
 ``{"stage": str, "progress": float}``, and finally ``{"done": true, "outputs": {...}}``. The persistent
 worker (``python -m polysense.model.reconstruction.worker``, addon/model_worker.py) speaks the same lines
@@ -36,6 +36,9 @@ class ReconstructCancelled(ReconstructError):
 
 @dataclasses.dataclass(frozen=True)
 class ReconstructOptions:
+    """The panel's settings: the fields of the model's ``ReconstructConfig`` that the add-on sets, by the same
+    names (:meth:`to_config`; every other setting keeps the model's default). Importing this needs no model."""
+
     checkpoint: str | None = None
     """Model weights; None uses the model's default."""
     outputs: tuple[str, ...] = OUTPUT_KINDS
@@ -47,6 +50,18 @@ class ReconstructOptions:
     poses: str | None = None
     """Known poses of the images (a polysense cameras.json or a nerfstudio transforms.json, in the dataset's
     units): they replace the model's registration. None: pose-free."""
+
+    def to_config(self):
+        """The model's ``polysense.model.reconstruction.config.ReconstructConfig`` of these options."""
+        from polysense.model.reconstruction.config import ReconstructConfig
+
+        return ReconstructConfig(
+            checkpoint=self.checkpoint or None,
+            outputs=tuple(self.outputs),
+            max_gaussians=self.max_gaussians or None,
+            merge=self.merge,
+            poses=self.poses or None,
+        )
 
 
 def in_process_available() -> tuple[bool, str]:
@@ -100,12 +115,8 @@ def run_in_process(
 
     try:
         return dict(
-            reconstruct_files(
-                list(image_paths), out_dir, checkpoint=options.checkpoint, outputs=tuple(options.outputs),
-                max_gaussians=options.max_gaussians, merge=options.merge, progress=on_progress,
-                poses=options.poses or None,
-            )
-        )  # fmt: skip
+            reconstruct_files(list(image_paths), out_dir, options.to_config(), progress=on_progress)
+        )
     except ReconstructError:
         raise
     except Exception as exc:
@@ -119,7 +130,8 @@ def external_command(
     cmd = [
         python,
         "-m",
-        "polysense.model.reconstruction.reconstruct",
+        "polysense.cli",
+        "reconstruct",
         *image_paths,
         "-o",
         os.fspath(out_dir),

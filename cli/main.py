@@ -13,7 +13,7 @@ SUBCOMMANDS = {
     "generate": ("polysense.cli.generate", "generate a synthetic multi-sensor dataset"),
     "bench": ("polysense.cli.bench", "run a benchmark: generator | polarization | lidar | model | merge | addon"),
     "train": ("polysense.model.training.train", "train the reconstruction model"),
-    "reconstruct": ("polysense.model.reconstruction.reconstruct", "images -> gaussians.ply, mesh, cameras"),
+    "reconstruct": ("polysense.cli.reconstruct", "images -> gaussians.ply, mesh, cameras"),
     "eval": ("polysense.model.evaluation.evaluate", "evaluate a checkpoint on a dataset"),
 }
 

@@ -41,7 +41,7 @@ def test_external_command_and_progress_parsing():
         checkpoint="/w.safetensors", outputs=("gaussians", "cameras"), max_gaussians=5000, merge=False
     )
     cmd = rr.external_command("/py", ["/a.png", "/b.png"], "/out", opts)
-    assert cmd[:5] == ["/py", "-m", "polysense.model.reconstruction.reconstruct", "/a.png", "/b.png"]
+    assert cmd[:6] == ["/py", "-m", "polysense.cli", "reconstruct", "/a.png", "/b.png"]
     assert cmd[cmd.index("-o") + 1] == "/out" and "--progress-jsonl" in cmd and "--no-merge" in cmd
     assert cmd[cmd.index("--checkpoint") + 1] == "/w.safetensors"
     assert cmd[cmd.index("--max-gaussians") + 1] == "5000"
