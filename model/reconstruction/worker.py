@@ -3,19 +3,19 @@
     python -m polysense.model.reconstruction.worker [--checkpoint PATH] [--device cpu]
 
 The Blender add-on starts it once (addon/model_worker.py) so that only the first Reconstruct click pays for
-importing torch and loading the checkpoint. One request is one ``polysense reconstruct`` call: the same
-inputs (the keyword arguments of :func:`~polysense.model.reconstruction.reconstruct.reconstruct_files`) and
-the same files and ``report.json`` in the output folder, through the same function. What differs in
-``report.json`` is what describes the process rather than the reconstruction: ``timings_s.load_model`` is
-~0 (the model was loaded at start, or by the first request naming another checkpoint) and
-``peak_memory_mb`` is the worker's peak so far.
+importing torch and loading the checkpoint. One request is one ``polysense reconstruct`` call: the images, the
+output folder and a :class:`~polysense.model.reconstruction.config.ReconstructConfig` (as ``to_dict`` writes
+it, any subset of its keys), run through the same :func:`~polysense.model.reconstruction.reconstruct.
+reconstruct_files`, so the same files and ``report.json``. What differs in ``report.json`` is what describes
+the process rather than the reconstruction: ``timings_s.load_model`` is ~0 (the network was loaded at start,
+or by the first request naming another checkpoint or device), ``peak_memory_mb`` is the worker's peak so far,
+and ``checkpoint`` reads ``<in memory>`` when the request names none (the CLI then names the shipped file).
 
 Protocol (UTF-8, one JSON object per line):
 
 * stdout, once at start: ``{"ready": true, "pid": int, "checkpoint": str, "import_s": float, "load_s": float}``
   (or ``{"ready": false, "error": str}`` and exit code 2 when the checkpoint does not load).
-* stdin, a request: ``{"id": int, "reconstruct": {"images": [str, ...], "out": str, "checkpoint": str | null,
-  "outputs": [...], "max_gaussians": int | null, "merge": bool, "poses": str | null, ...}}``.
+* stdin, a request: ``{"id": int, "reconstruct": {"images": [str, ...], "out": str, "config": {...}}}``.
 * stdout, per request: ``{"id", "stage", "progress"}`` lines as ``--progress-jsonl`` prints them, then
   ``{"id", "done": true, "outputs": {name: path}}`` or ``{"id", "done": false, "error": str, "cancelled": bool}``.
 * stdin, ``{"id": int, "cancel": true}``: the request stops at its next progress step and answers
@@ -39,18 +39,7 @@ import traceback
 from pathlib import Path
 from typing import IO
 
-#: ``reconstruct_files`` parameters a request may not set: the worker supplies them.
-_SUPPLIED = frozenset({"image_paths", "out_dir", "progress", "reconstructor"})
-
-
-def request_keys() -> frozenset[str]:
-    """The keys of a request: ``images``, ``out`` and every keyword of ``reconstruct_files`` the worker does
-    not supply itself (read from its signature, so the two cannot drift apart)."""
-    import inspect
-
-    from polysense.model.reconstruction.reconstruct import reconstruct_files
-
-    return frozenset({"images", "out"}) | (frozenset(inspect.signature(reconstruct_files).parameters) - _SUPPLIED)
+REQUEST_KEYS = frozenset({"images", "out", "config"})
 
 
 class Cancelled(Exception):
@@ -71,58 +60,46 @@ class _Channel:
 
 
 class Worker:
-    """Holds the loaded :class:`Reconstructor` of the last (checkpoint, device, reference) used; a request
-    naming another one replaces it."""
+    """Holds the network of the last (checkpoint, device) used; a request naming another one replaces it."""
 
-    def __init__(self, device: str = "cpu") -> None:
-        self.device = device
-        self._key: tuple | None = None
+    def __init__(self) -> None:
+        self._key: tuple[str, str] | None = None
         self._reconstructor = None
 
-    @staticmethod
-    def resolve_checkpoint(checkpoint: str | os.PathLike | None) -> str:
-        return str(Path(checkpoint or _default_checkpoint()).resolve())
+    @property
+    def checkpoint(self) -> str | None:
+        """The loaded checkpoint's resolved path (None before the first load)."""
+        return None if self._key is None else self._key[0]
 
-    def reconstructor(self, checkpoint: str, device: str, reference: str):
-        from polysense.model.reconstruction.reconstruct import Reconstructor
+    def reconstructor(self, config):
+        """A loaded :class:`Reconstructor` for ``config``'s checkpoint and device (loaded on a change only)."""
+        from polysense.model import checkpoint as ckpt
+        from polysense.model.reconstruction.config import ReconstructConfig
+        from polysense.model.reconstruction.reconstructor import Reconstructor
 
-        key = (checkpoint, device, reference)
+        checkpoint = Path(config.checkpoint or ckpt.DEFAULT_CHECKPOINT).resolve()
+        key = (str(checkpoint), config.device)
         if key != self._key:
-            self._reconstructor = None  # free the old model before loading the new one
-            self._reconstructor = Reconstructor(checkpoint, device=device, reference=reference)
+            self._reconstructor = None  # free the old network before loading the new one
+            self._reconstructor = Reconstructor(ReconstructConfig(checkpoint=checkpoint, device=config.device))
             self._key = key
         return self._reconstructor
 
     def run(self, request: dict, progress) -> dict[str, str]:
         """One request -> ``reconstruct_files``'s ``{output name: path}``."""
+        from polysense.model.reconstruction.config import ReconstructConfig
         from polysense.model.reconstruction.reconstruct import reconstruct_files
 
-        keys = request_keys()
-        unknown = set(request) - keys
+        unknown = set(request) - REQUEST_KEYS
         if unknown:
-            raise ValueError(f"unknown request keys {sorted(unknown)}; expected a subset of {sorted(keys)}")
-        if not request.get("images") or not request.get("out"):
-            raise ValueError("a request needs 'images' (a non-empty list) and 'out' (a folder)")
-        kwargs = dict(request)
-        images, out = [str(p) for p in kwargs.pop("images")], kwargs.pop("out")
-        # As given (report.json names it as the CLI does); the cache key is the resolved path.
-        checkpoint = kwargs.pop("checkpoint", None)
-        given = str(checkpoint) if checkpoint else str(_default_checkpoint())
-        device = kwargs.pop("device", None) or self.device
-        reference = kwargs.pop("reference", None) or "consensus"
-        if "outputs" in kwargs:
-            kwargs["outputs"] = tuple(kwargs["outputs"])
-        rec = self.reconstructor(self.resolve_checkpoint(checkpoint), device, reference)
+            raise ValueError(f"unknown request keys {sorted(unknown)}; expected a subset of {sorted(REQUEST_KEYS)}")
+        images, out = request.get("images"), request.get("out")
+        if not images or not isinstance(images, list) or not out:
+            raise ValueError("a request needs 'images' (a non-empty list of paths) and 'out' (a folder)")
+        config = ReconstructConfig.from_dict(request.get("config") or {})
         return reconstruct_files(
-            images, out, checkpoint=given, reconstructor=rec, device=device, reference=reference,
-            progress=progress, **kwargs,
-        )  # fmt: skip
-
-
-def _default_checkpoint() -> Path:
-    from polysense.model import checkpoint as ckpt
-
-    return ckpt.DEFAULT_CHECKPOINT
+            [str(p) for p in images], out, config, progress, reconstructor=self.reconstructor(config)
+        )
 
 
 class _Inbox:
@@ -218,20 +195,22 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     channel = _Channel(_private_stdout())
     t0 = time.perf_counter()
-    worker = Worker(args.device)
+    worker = Worker()
     try:
         import polysense.model.reconstruction.reconstruct  # noqa: F401  (the import the CLI pays on every call)
+        from polysense.model.reconstruction.config import ReconstructConfig
 
         import_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        checkpoint = worker.resolve_checkpoint(args.checkpoint)
-        worker.reconstructor(checkpoint, args.device, "consensus")
+        config = ReconstructConfig(checkpoint=Path(args.checkpoint) if args.checkpoint else None, device=args.device)
+        worker.reconstructor(config)
         load_s = time.perf_counter() - t1
     except Exception as exc:
         traceback.print_exc(file=sys.stderr)
         channel.send({"ready": False, "error": f"{type(exc).__name__}: {exc}"})
         return 2
-    channel.send({"ready": True, "pid": os.getpid(), "checkpoint": checkpoint, "import_s": import_s, "load_s": load_s})
+    ready = {"ready": True, "pid": os.getpid(), "checkpoint": worker.checkpoint, "import_s": import_s, "load_s": load_s}
+    channel.send(ready)
     serve(sys.stdin, channel, worker)
     return 0
 
