@@ -69,9 +69,9 @@ def run(checkpoint: str | None, resolution: int, views: int = 8, reference: str 
     import numpy as np
 
     from polysense.core import dataset_format, frames
-    from polysense.model.reconstruction.reconstruct import Reconstructor
+    from polysense.model.reconstruction.reconstruct import ReconstructConfig, Reconstructor
 
-    rec = Reconstructor(checkpoint, reference=reference)
+    rec = Reconstructor(ReconstructConfig(checkpoint=checkpoint, reference=reference))
     rows = {}
     with tempfile.TemporaryDirectory(prefix="polysense-counts-") as tmp:
         tmp = Path(tmp)

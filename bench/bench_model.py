@@ -26,6 +26,7 @@ import torch
 
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ModelConfig, ReconNet
+from polysense.model.reconstruction.config import ReconstructConfig
 from polysense.model.reconstruction.reconstruct import Reconstructor, reconstruct_files
 
 STAGES = (
@@ -68,7 +69,10 @@ def bench_inference(rec: Reconstructor, views: list[int], size: int, repeats: in
         for r in range(repeats + 1):
             t0 = time.perf_counter()
             out = reconstruct_files(
-                paths[:v], tmp / f"out_{v}", outputs=("gaussians", "mesh", "cameras"), reconstructor=rec
+                paths[:v],
+                tmp / f"out_{v}",
+                ReconstructConfig(outputs=("gaussians", "mesh", "cameras")),
+                reconstructor=rec,
             )
             wall = time.perf_counter() - t0
             rep = json.loads(Path(out["report"]).read_text())
@@ -101,7 +105,7 @@ def bench_add_views(model: ReconNet, n_views: int, size: int, tmp: Path) -> list
         paths.append(p)
     times = {}
     for name, incremental in (("joint", False), ("incremental", True)):
-        rec = Reconstructor(model=model, incremental=incremental)
+        rec = Reconstructor(ReconstructConfig(incremental=incremental), model=model)
         rec.reconstruct(paths[:1])  # warm-up
         rec.reconstruct(paths[:1])
         ts = []
@@ -282,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     path = Path(args.checkpoint) if args.checkpoint else ckpt.DEFAULT_CHECKPOINT
     if path.is_file():
-        rec, model_name = Reconstructor(path), str(path.name)
+        rec, model_name = Reconstructor(ReconstructConfig(checkpoint=path)), str(path.name)
     else:
         torch.manual_seed(0)
         rec, model_name = Reconstructor(model=ReconNet(ModelConfig())), "random-init default ModelConfig"

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from polysense.core import dataset_format
+from polysense.model.reconstruction.config import ReconstructConfig
 
 
 def pick_held_out(root: Path) -> Path:
@@ -80,7 +81,7 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
     _, files = dataset_format.read_cameras(obj)
     order = view_order(obj.name, len(files), 0)
     images = [obj / files[int(i)]["rgb"] for i in order[:4]]
-    rec = Reconstructor(checkpoint)
+    rec = Reconstructor(ReconstructConfig(checkpoint=checkpoint))
     out.mkdir(parents=True, exist_ok=True)
     written = reconstruct_files(images, out, reconstructor=rec)
     cfg = EvalConfig(dataset=root, points=8192)

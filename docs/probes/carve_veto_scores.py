@@ -25,6 +25,7 @@ import numpy as np
 from polysense.core import dataset_format, frames
 from polysense.model.evaluation import metrics as M
 from polysense.model.evaluation.evaluate import _gt_mesh, held_out_objects, view_order
+from polysense.model.reconstruction.config import ReconstructConfig
 from polysense.model.reconstruction.reconstruct import Reconstructor, model_intrinsics
 from polysense.model.reconstruction.silhouette import dilate_masks, inside_silhouette
 from polysense.model.training.data import DataConfig, load_object
@@ -44,10 +45,7 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="write the per-view rows as JSON")
     args = ap.parse_args()
     rec = Reconstructor(
-        None,
-        reference="first",
-        carve_estimated_poses=True,
-        consistency_footprints=0.0,
+        ReconstructConfig(checkpoint=None, reference="first", consistency_footprints=0.0), carve_estimated_poses=True
     )
     rows = []
     for d in held_out_objects(Path(args.dataset), "all"):

@@ -49,5 +49,11 @@ def wp(out, T):
 
 R.with_poses = wp
 E.run_eval(
-    E.EvalConfig(dataset=Path("data/eval"), out=Path(out_dir), split="all", oracle_poses=True, reference="first")
+    E.EvalConfig(
+        dataset=Path("data/eval"),
+        out=Path(out_dir),
+        split="all",
+        oracle_poses=True,
+        reconstruct=E.ReconstructConfig(reference="first"),
+    )
 )

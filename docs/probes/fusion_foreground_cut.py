@@ -32,6 +32,6 @@ E.run_eval(
         dataset=Path(sys.argv[3] if len(sys.argv) > 3 else "data/eval"),
         out=Path(sys.argv[2]),
         split="all",
-        reference="first",
+        reconstruct=E.ReconstructConfig(reference="first"),
     )
 )

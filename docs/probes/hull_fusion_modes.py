@@ -14,6 +14,7 @@ with exact masks): the classical oracle the model has to match.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import zlib
 from pathlib import Path
@@ -90,8 +91,13 @@ def main() -> None:
                 np.where(fg0, obj.depth_z[ids[0]], 0.0), obj.K_px[ids[0]], obj.world_from_cam[ids[0]]
             )[fg0]
             for name, mode in modes.items():
-                rec.hull_fusion = None if mode is None else hull_fusion.HullFusionConfig(mode=mode)
-                result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given)
+                fused = {
+                    "fuse_into_hull": mode is not None,
+                    "hull_fusion": hull_fusion.HullFusionConfig(mode=mode or "clip"),
+                }
+                result = rec.with_config(dataclasses.replace(rec.config, **fused)).reconstruct(
+                    [obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given
+                )
                 # the output's own (fused) points of the reference view's pixels
                 pred_corr = result.output.points_cam0[0, 0].double().cpu().numpy()[fg0]
                 rng = np.random.default_rng([0, zlib.crc32(obj.uid.encode()), n])

@@ -17,7 +17,11 @@ from polysense.model.reconstruction import known_poses as kp
 from polysense.model.reconstruction import reconstruct as R
 
 torch.set_num_threads(2)
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
+rec = R.Reconstructor(
+    R.ReconstructConfig(
+        checkpoint="model/checkpoints/polysense_small.safetensors", align_views=False, reference="first"
+    )
+)
 grid = np.round(np.arange(0.70, 1.31, 0.05), 2)
 print("scale     ", " ".join(f"{g:5.2f}" for g in grid))
 best = []

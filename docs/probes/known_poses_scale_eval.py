@@ -16,12 +16,14 @@ from polysense.model.reconstruction import reconstruct as R
 torch.set_num_threads(2)
 mode = sys.argv[1]
 n = int(sys.argv[2])
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")
+rec = R.Reconstructor(
+    R.ReconstructConfig(checkpoint="model/checkpoints/polysense_small.safetensors", reference="first")
+)
 orig = rec.reconstruct
 rec.reconstruct = lambda imgs, progress=None, cam0_from_cam=None: orig(
     imgs, progress, cam0_from_cam, None if mode == "auto" else float(mode)
 )
-cfg = E.EvalConfig(dataset=Path("data/eval"), oracle_poses=True, reference="first")
+cfg = E.EvalConfig(dataset=Path("data/eval"), oracle_poses=True, reconstruct=E.ReconstructConfig(reference="first"))
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", n):
     recs += E.evaluate_object(rec, d, (1, 2, 4, 8), cfg)

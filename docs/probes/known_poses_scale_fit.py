@@ -16,7 +16,9 @@ from polysense.model.reconstruction import known_poses as kp
 from polysense.model.reconstruction import reconstruct as R
 
 torch.set_num_threads(2)
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")
+rec = R.Reconstructor(
+    R.ReconstructConfig(checkpoint="model/checkpoints/polysense_small.safetensors", reference="first")
+)
 rows = []
 for d in E.held_out_objects(Path("data/eval"), "all", int(sys.argv[1])):
     cams, files = dataset_format.read_cameras(d)

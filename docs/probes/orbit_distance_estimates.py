@@ -15,7 +15,11 @@ from polysense.model.reconstruction import reconstruct as R
 from polysense.model.training.data import DataConfig, load_object
 
 torch.set_num_threads(2)
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
+rec = R.Reconstructor(
+    R.ReconstructConfig(
+        checkpoint="model/checkpoints/polysense_small.safetensors", align_views=False, reference="first"
+    )
+)
 rows = []
 for d in E.held_out_objects(Path("data/eval"), "all", 27):
     obj = load_object(d, DataConfig(image_size=64))

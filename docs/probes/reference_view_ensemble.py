@@ -18,6 +18,7 @@ import torch
 
 from polysense.model.evaluation.evaluate import EvalConfig, run_eval
 from polysense.model.network import ReconOutput, pixel_gaussian_set
+from polysense.model.reconstruction.config import ReconstructConfig
 from polysense.model.reconstruction.reconstruct import Reconstructor
 
 PER_VIEW = (
@@ -100,9 +101,15 @@ def main() -> None:
     ap.add_argument("--max-objects", type=int, default=0)
     args = ap.parse_args()
     cfg = EvalConfig(
-        dataset=Path(args.dataset), out=Path(args.out), split="all", max_objects=args.max_objects, reference="first"
+        dataset=Path(args.dataset),
+        out=Path(args.out),
+        split="all",
+        max_objects=args.max_objects,
+        reconstruct=ReconstructConfig(reference="first"),
     )
-    rec = EnsembleReconstructor(None, queries=args.queries, joint=args.joint, reference="first")
+    rec = EnsembleReconstructor(
+        ReconstructConfig(checkpoint=None, reference="first"), queries=args.queries, joint=args.joint
+    )
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():
         print(

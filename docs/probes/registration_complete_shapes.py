@@ -5,7 +5,6 @@ import time
 import warnings
 
 warnings.filterwarnings("ignore")
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ from polysense.model.reconstruction.silhouette import dilate_masks
 from polysense.model.training.data import DataConfig, load_object
 
 torch.set_num_threads(1)
-rec = R.Reconstructor(sys.argv[1], align_views=True, reference="first")
+rec = R.Reconstructor(R.ReconstructConfig(checkpoint=sys.argv[1], align_views=True, reference="first"))
 NV = int(sys.argv[2])
 trim = float(sys.argv[3])
 w = float(sys.argv[4])

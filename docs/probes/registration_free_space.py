@@ -78,7 +78,7 @@ def align(points_own, fg_prob, T_pred, q, cfg=None, rng=None, K_px=None, **kw):
 
 
 va.align_views = align
-rec = R.Reconstructor(ck, reference="first")
+rec = R.Reconstructor(R.ReconstructConfig(checkpoint=ck, reference="first"))
 cur = {}
 orig_rec = rec.reconstruct
 
@@ -112,7 +112,12 @@ def realign(out, cfg=None):
 R._realign_views = realign
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", nobj):
-    recs += E.evaluate_object(rec, d, (1, 2, 4, 8), E.EvalConfig(dataset=Path("data/eval"), reference="first"))
+    recs += E.evaluate_object(
+        rec,
+        d,
+        (1, 2, 4, 8),
+        E.EvalConfig(dataset=Path("data/eval"), reconstruct=E.ReconstructConfig(reference="first")),
+    )
 for n in (1, 2, 4, 8):
     print(
         n,

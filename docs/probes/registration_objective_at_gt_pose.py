@@ -16,7 +16,7 @@ from polysense.model.reconstruction.silhouette import dilate_masks
 from polysense.model.training.data import DataConfig, load_object
 
 torch.set_num_threads(1)
-rec = R.Reconstructor(sys.argv[1], align_views=True, reference="first")
+rec = R.Reconstructor(R.ReconstructConfig(checkpoint=sys.argv[1], align_views=True, reference="first"))
 cfg = va.AlignConfig()
 rows = []
 for d in E.held_out_objects(Path("data/eval"), "all", 10):

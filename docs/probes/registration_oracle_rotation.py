@@ -33,7 +33,9 @@ from polysense.model.reconstruction import view_alignment as va
 
 torch.set_num_threads(2)
 mode, fusion, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", reference="first")
+rec = R.Reconstructor(
+    R.ReconstructConfig(checkpoint="model/checkpoints/polysense_small.safetensors", reference="first")
+)
 orig_reconstruct, orig_register = rec.reconstruct, va.register_view
 state = {"R": [], "k": 0}
 LOOKAT_OFFSET = 0.264  # object centre behind the median visible depth (orbit_distance_estimates.py, data/eval)
@@ -231,7 +233,7 @@ def reconstruct(imgs, progress=None, cam0_from_cam=None):
 
 
 rec.reconstruct = reconstruct
-cfg = E.EvalConfig(dataset=Path("data/eval"), oracle_poses=True, reference="first")
+cfg = E.EvalConfig(dataset=Path("data/eval"), oracle_poses=True, reconstruct=E.ReconstructConfig(reference="first"))
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", n):
     recs += E.evaluate_object(rec, d, (1, 2, 4, 8), cfg)

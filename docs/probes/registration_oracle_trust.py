@@ -27,11 +27,13 @@ from polysense.model.reconstruction.view_alignment import AlignConfig
 
 sw = float(sys.argv[6]) if len(sys.argv) > 6 else 1.0
 rec = R.Reconstructor(
-    ck,
-    align_config=AlignConfig(silhouette_weight=sw),
-    consistency_footprints=0.0 if fusion != "filter" else 2.0,
+    R.ReconstructConfig(
+        checkpoint=ck,
+        align=AlignConfig(silhouette_weight=sw),
+        consistency_footprints=0.0 if fusion != "filter" else 2.0,
+        reference="first",
+    ),
     carve_estimated_poses=fusion == "carve",
-    reference="first",
 )
 cur = {}
 orig_rec = rec.reconstruct
@@ -77,7 +79,7 @@ def realign(out, cfg=None):
 
 
 R._realign_views = realign
-cfg = E.EvalConfig(dataset=Path("data/eval"), reference="first")
+cfg = E.EvalConfig(dataset=Path("data/eval"), reconstruct=E.ReconstructConfig(reference="first"))
 recs = []
 for d in E.held_out_objects(Path("data/eval"), "all", nobj):
     recs += E.evaluate_object(rec, d, (1, 2, 4, 8), cfg)

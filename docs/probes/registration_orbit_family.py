@@ -23,7 +23,11 @@ torch.set_num_threads(2)
 NV = int(sys.argv[1])
 W_RES = float(sys.argv[2])
 NOBJ = int(sys.argv[3]) if len(sys.argv) > 3 else 27
-rec = R.Reconstructor("model/checkpoints/polysense_small.safetensors", align_views=False, reference="first")
+rec = R.Reconstructor(
+    R.ReconstructConfig(
+        checkpoint="model/checkpoints/polysense_small.safetensors", align_views=False, reference="first"
+    )
+)
 
 
 def Wl(az, e, r):

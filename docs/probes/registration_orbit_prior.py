@@ -24,7 +24,7 @@ from polysense.model.reconstruction.silhouette import dilate_masks
 from polysense.model.training.data import DataConfig, load_object
 
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1], align_views=False, reference="first")
+rec = R.Reconstructor(R.ReconstructConfig(checkpoint=sys.argv[1], align_views=False, reference="first"))
 cfg = va.AlignConfig()
 nv = int(sys.argv[2])
 w_sil = float(sys.argv[3])

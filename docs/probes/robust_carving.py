@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from polysense.model.evaluation.evaluate import EvalConfig, run_eval
+from polysense.model.reconstruction.config import ReconstructConfig
 from polysense.model.reconstruction.reconstruct import _MIN_CARVE_PIXELS, Reconstructor, model_intrinsics
 from polysense.model.reconstruction.silhouette import dilate_masks, inside_silhouette
 
@@ -55,14 +56,16 @@ def main() -> None:
     ap.add_argument("--consistency-footprints", type=float, default=0.0)
     args = ap.parse_args()
     cfg = EvalConfig(
-        dataset=Path(args.dataset), out=Path(args.out), split="all", oracle_poses=args.oracle_poses, reference="first"
+        dataset=Path(args.dataset),
+        out=Path(args.out),
+        split="all",
+        oracle_poses=args.oracle_poses,
+        reconstruct=ReconstructConfig(reference="first"),
     )
     rec = RobustCarveReconstructor(
-        None,
-        reference="first",
+        ReconstructConfig(checkpoint=None, reference="first", consistency_footprints=args.consistency_footprints),
         fraction=args.fraction,
         carve_estimated_poses=True,
-        consistency_footprints=args.consistency_footprints,
     )
     s = run_eval(cfg, rec)
     for k, row in s["by_views"].items():

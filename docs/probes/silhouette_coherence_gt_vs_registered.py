@@ -11,11 +11,11 @@ from scipy import ndimage
 from polysense.core import dataset_format, frames
 from polysense.model.evaluation import evaluate as E
 from polysense.model.reconstruction import reconstruct as R
-from polysense.model.reconstruction.silhouette import dilate_masks, project_to_pixels
+from polysense.model.reconstruction.silhouette import project_to_pixels
 from polysense.model.training.data import DataConfig, load_object
 
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1], reference="first")
+rec = R.Reconstructor(R.ReconstructConfig(checkpoint=sys.argv[1], reference="first"))
 NV = int(sys.argv[2])
 
 

@@ -18,7 +18,7 @@ from polysense.model.reconstruction.silhouette import project_to_pixels
 from polysense.model.training.data import DataConfig, load_object
 
 torch.set_num_threads(2)
-rec = R.Reconstructor(sys.argv[1], reference="first")
+rec = R.Reconstructor(R.ReconstructConfig(checkpoint=sys.argv[1], reference="first"))
 NGRID = int(sys.argv[2]) if len(sys.argv) > 2 else 24
 
 

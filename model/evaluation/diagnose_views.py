@@ -31,10 +31,10 @@ COLUMNS = ("fg_iou", "threshold_iou", "depth_err", "relief_err", "relief_std_pre
 def view_rows(checkpoint: str | None, dataset: Path, views: int, max_objects: int = 0) -> list[dict]:
     from polysense.core import dataset_format
     from polysense.model.evaluation.evaluate import held_out_objects, view_order
-    from polysense.model.reconstruction.reconstruct import Reconstructor
+    from polysense.model.reconstruction.reconstruct import ReconstructConfig, Reconstructor
     from polysense.model.training.data import FIXED_BACKGROUND_RGB, DataConfig, load_object
 
-    rec = Reconstructor(checkpoint, align_views=False, reference="first")
+    rec = Reconstructor(ReconstructConfig(checkpoint=checkpoint, align_views=False, reference="first"))
     rows = []
     for d in held_out_objects(dataset, "all", max_objects):
         obj = load_object(d, DataConfig(image_size=rec.cfg.image_size))

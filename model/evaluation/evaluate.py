@@ -2,6 +2,10 @@
 
     polysense eval --dataset DATA --checkpoint CKPT --out OUT [--view-counts 1 2 4 8] [--split val]
 
+Every reconstruction setting is a flag of the nested :class:`ReconstructConfig` (``--checkpoint``,
+``--reference``, ``--consistency-footprints``, ``--align.max-silhouette-cost``, ``--mesh.resolution``, ...),
+the same flags as ``polysense reconstruct``.
+
 For every held-out object (``polysense.model.training.data.split_of`` == split) and every view count n, the first n
 views of a fixed permutation of its views (``rng = default_rng([seed, crc32(uid)])``, so the n-view set
 contains the (n/2)-view set) are reconstructed by :class:`polysense.model.reconstruction.reconstruct.Reconstructor` from
@@ -36,11 +40,14 @@ import json
 import time
 import zlib
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from polysense.core import dataset_format, frames
 from polysense.model.evaluation import metrics as M
+from polysense.model.reconstruction.config import ReconstructConfig
 
 OUTPUTS = ("merged", "pixel", "mesh")
 
@@ -51,8 +58,6 @@ class EvalConfig:
 
     dataset: Path
     """Dataset root (generator output) holding the held-out objects."""
-    checkpoint: Path | None = None
-    """Model weights (.safetensors); None = the shipped checkpoint."""
     out: Path = Path("eval_out")
     """Folder for eval.json, eval.md and the charts."""
     split: str = "val"
@@ -65,26 +70,15 @@ class EvalConfig:
     """Points sampled from each prediction and from the GT mesh."""
     seed: int = 0
     """Seed of the view permutations and point sampling."""
-    mesh_resolution: int = 48
-    """TSDF grid resolution for the mesh output."""
     mesh_registered_views: bool = False
     """Fuse the depth of every registered view into the mesh, not only the reference view's
     (``Result.mesh_views``; with given poses every view is fused anyway)."""
-    device: str = "cpu"
-    """Torch device for the network."""
-    consistency_footprints: float = 1.0
-    """Reconstructor option: the cross-view consistency filter with registered poses (0 disables)."""
-    carve_dilate_px: int | None = 2
-    """Reconstructor option: silhouette carving mask growth in pixels (None disables carving)."""
-    max_silhouette_cost: float = 0.35
-    """Registration option: views whose silhouette disagreement exceeds this are left out."""
-    incremental: bool = False
-    """Reconstructor option: views run through the network one at a time (constant cost per added view)."""
-    reference: str = "consensus"
-    """Reconstructor option: the output frame's view, "consensus" (default) or "first"."""
     oracle_poses: bool = False
     """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
     bound that separates what the per-view geometry and the fusion can do from pose estimation."""
+    reconstruct: Annotated[ReconstructConfig, tyro.conf.arg(name="", prefix_name=False)] = ReconstructConfig()
+    """The reconstruction's settings (its flags unprefixed: ``--checkpoint``, ``--reference``, ...); its
+    ``outputs``, ``poses`` and ``pose_scale`` are not used here (``--oracle-poses`` gives the poses)."""
 
 
 def held_out_objects(root: Path, split: str, max_objects: int = 0) -> list[Path]:
@@ -116,7 +110,6 @@ def _gt_mesh(obj_dir: Path, meta: dict):
 
 def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalConfig) -> list[dict]:
     """One record per view count for one object folder (see the module docstring)."""
-    from polysense.model.reconstruction.mesh_extract import MeshConfig
     from polysense.model.reconstruction.reconstruct import result_mesh
     from polysense.model.training.data import DataConfig, load_object
 
@@ -161,7 +154,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         pixel = result.pixel_gaussians.index(result.pixel_gaussians.opacities >= 0.02)
         t0 = time.perf_counter()
         try:
-            pred_mesh = result_mesh(result, MeshConfig(resolution=cfg.mesh_resolution), cfg.mesh_registered_views)
+            pred_mesh = result_mesh(result, cfg.reconstruct.mesh, cfg.mesh_registered_views)
         except ValueError as exc:  # e.g. no predicted foreground: score the mesh as missing, keep going
             pred_mesh, rec_out["mesh_error"] = None, str(exc)
         t_mesh = time.perf_counter() - t0
@@ -259,7 +252,7 @@ def markdown_report(summary: dict) -> str:
     cols = [("runs", 0), ("count_pixel", 0), ("count_merged", 0), ("merged_chamfer", 4), ("merged_fscore@0.01", 3), ("merged_fscore@0.02", 3),
             ("merged_fscore@0.05", 3), ("pixel_fscore@0.05", 3), ("mesh_chamfer", 4), ("mesh_fscore@0.05", 3), ("normal_mean_deg", 1),
             ("pixel_normal_mean_deg", 1), ("abs_rel", 3), ("delta_1.25", 3), ("rot_err_deg", 1), ("trans_err", 3), ("reg_err", 3), ("views_left_out", 2), ("time_s", 3)]  # fmt: skip
-    lines = ["# polysense eval", "", f"Dataset `{summary['config']['dataset']}`, checkpoint `{summary['config']['checkpoint']}`, split `{summary['config']['split']}`, "
+    lines = ["# polysense eval", "", f"Dataset `{summary['config']['dataset']}`, checkpoint `{summary['config']['reconstruct']['checkpoint']}`, split `{summary['config']['split']}`, "
              f"{summary['objects']} objects. Protocol: `polysense/model/evaluation/metrics.py` and `model/evaluation/evaluate.py` docstrings.", ""]  # fmt: skip
     for title, key in (
         ("Per number of input views", "by_views"),
@@ -341,30 +334,27 @@ def write_charts(summary: dict, records: list[dict], out: Path) -> None:
 
 
 def run_eval(cfg: EvalConfig, reconstructor=None) -> dict:
-    """Evaluate and write the outputs; ``reconstructor`` overrides loading ``cfg.checkpoint``."""
+    """Evaluate and write the outputs; ``reconstructor`` overrides loading ``cfg.reconstruct.checkpoint``."""
     from polysense.model.reconstruction.reconstruct import Reconstructor
 
     objs = held_out_objects(Path(cfg.dataset), cfg.split, cfg.max_objects)
     if not objs:
         raise ValueError(f"evaluate.py: {cfg.dataset}: no finished objects in split {cfg.split!r}")
     if reconstructor is None:
-        from polysense.model.reconstruction.view_alignment import AlignConfig
-
-        reconstructor = Reconstructor(
-            cfg.checkpoint,
-            device=cfg.device,
-            consistency_footprints=cfg.consistency_footprints,
-            carve_dilate_px=cfg.carve_dilate_px,
-            incremental=cfg.incremental,
-            align_config=AlignConfig(max_silhouette_cost=cfg.max_silhouette_cost),
-            reference=cfg.reference,
-        )
+        reconstructor = Reconstructor(cfg.reconstruct)
     rec = reconstructor
     records = []
     for d in objs:
         records.extend(evaluate_object(rec, d, tuple(cfg.view_counts), cfg))
     summary = {
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()},
+        "config": {
+            **{
+                k: (str(v) if isinstance(v, Path) else v)
+                for k, v in dataclasses.asdict(cfg).items()
+                if k != "reconstruct"
+            },
+            "reconstruct": cfg.reconstruct.to_dict(),
+        },
         "objects": len(objs),
         "by_views": aggregate(records),
         "by_category": aggregate(records, lambda r: r["categories"]),

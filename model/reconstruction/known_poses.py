@@ -11,8 +11,8 @@ views are carved against each other's silhouettes, and every added view adds sur
   is not listed matches by file name when exactly one view has that name.
 * :func:`relative_poses` turns them into ``cam0_from_cam`` (view 0's OpenCV frame, the output frame).
 * The model predicts geometry at the scale of its training objects (largest side 1), so poses in those units
-  (``--poses-scale 1``, the default) fit as they are; poses in other units take a known factor
-  (``--poses-scale 0.25``). For a solve of unknown scale (photogrammetry), ``--poses-scale auto`` runs
+  (``--pose-scale 1``, the default) fit as they are; poses in other units take a known factor
+  (``--pose-scale 0.25``). For a solve of unknown scale (photogrammetry), ``--pose-scale auto`` runs
   :func:`fit_translation_scale`: the factor on every translation that best makes each view's predicted points
   fall inside view 0's predicted silhouette and view 0's (plus the query Gaussians) inside the view's, on a
   log grid. It is a fallback, and a measured one (shipped checkpoint, 27 data/eval objects, ground-truth

@@ -13,6 +13,8 @@ from fake_dataset import write_fake_dataset
 from polysense.model import checkpoint as ckpt
 from polysense.model.evaluation.evaluate import EvalConfig, cli_main, held_out_objects, run_eval, view_order
 from polysense.model.network import ReconNet
+from polysense.model.reconstruction.config import ReconstructConfig
+from polysense.model.reconstruction.mesh_extract import MeshConfig
 from polysense.model.reconstruction.reconstruct import Reconstructor
 from polysense.model.training.train import preset
 
@@ -35,7 +37,13 @@ def test_run_eval_writes_reports(dataset, tmp_path):
     torch.manual_seed(0)
     rec = Reconstructor(model=ReconNet(preset("tiny").model))
     assert [d.name for d in held_out_objects(dataset, "val")] == ["fake-box-000"]
-    cfg = EvalConfig(dataset=dataset, out=tmp_path / "ev", view_counts=(1, 2, 4, 8), points=2048, mesh_resolution=32)
+    cfg = EvalConfig(
+        dataset=dataset,
+        out=tmp_path / "ev",
+        view_counts=(1, 2, 4, 8),
+        points=2048,
+        reconstruct=ReconstructConfig(mesh=MeshConfig(resolution=32)),
+    )
     summary = run_eval(cfg, reconstructor=rec)
     assert set(summary["by_views"]) == {"1", "2", "4"}  # the object has 4 views: 8 is skipped
     recs = summary["records"]
@@ -70,7 +78,7 @@ def test_cli_with_checkpoint(dataset, tmp_path):
             "1",
             "--points",
             "1024",
-            "--mesh-resolution",
+            "--mesh.resolution",
             "24",
         ]
     )
@@ -89,7 +97,12 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
     torch.manual_seed(0)
     rec = Reconstructor(model=ReconNet(preset("tiny").model))
     cfg = EvalConfig(
-        dataset=dataset, out=tmp_path / "ev", view_counts=(2, 4), points=2048, mesh_resolution=32, oracle_poses=True
+        dataset=dataset,
+        out=tmp_path / "ev",
+        view_counts=(2, 4),
+        points=2048,
+        reconstruct=ReconstructConfig(mesh=MeshConfig(resolution=32)),
+        oracle_poses=True,
     )
     recs = run_eval(cfg, reconstructor=rec)["records"]
     for r in recs:

@@ -11,9 +11,11 @@ import torch
 from fake_dataset import write_fake_dataset
 from PIL import Image
 
+from polysense.cli.reconstruct import cli_main
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ReconNet
-from polysense.model.reconstruction.reconstruct import Reconstructor, cli_main, prepare_view, reconstruct_files
+from polysense.model.reconstruction.config import ReconstructConfig
+from polysense.model.reconstruction.reconstruct import Reconstructor, prepare_view, reconstruct_files
 from polysense.model.training.train import preset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -73,8 +75,10 @@ def test_consensus_reference_equals_that_view_given_first(setup, monkeypatch):
     root, path = setup
     imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
     monkeypatch.setattr(rv, "choose_reference", lambda D, fg, mirror=None: 2)
-    res = Reconstructor(path).reconstruct(imgs)
-    first = Reconstructor(path, reference="first").reconstruct([imgs[2], imgs[0], imgs[1]])
+    res = Reconstructor(ReconstructConfig(checkpoint=path)).reconstruct(imgs)
+    first = Reconstructor(ReconstructConfig(checkpoint=path, reference="first")).reconstruct(
+        [imgs[2], imgs[0], imgs[1]]
+    )
     assert res.reference_view == 2 and first.reference_view == 0 and list(res.input_order) == [2, 0, 1]
     torch.testing.assert_close(res.gaussians.means, first.gaussians.means, atol=0, rtol=0)
     pos = {2: 0, 0: 1, 1: 2}  # input index -> row of `first`
@@ -103,7 +107,9 @@ def test_consensus_reference_does_not_depend_on_the_input_order(setup):
 def test_max_gaussians_and_merge(setup, tmp_path):
     root, path = setup
     imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(2)]
-    out = reconstruct_files(imgs, tmp_path / "o", checkpoint=path, outputs=("gaussians",), max_gaussians=100)
+    out = reconstruct_files(
+        imgs, tmp_path / "o", ReconstructConfig(checkpoint=path, outputs=("gaussians",), max_gaussians=100)
+    )
     report = json.loads(open(out["report"]).read())
     assert report["counts"]["written_gaussians"] <= 100
 
@@ -120,7 +126,7 @@ def test_any_size_and_mode_inputs_and_K_mapping(setup, tmp_path):
     _, path = setup
     Image.fromarray(np.full((30, 50), 128, np.uint8), "L").save(tmp_path / "g.png")
     Image.fromarray(np.zeros((70, 20, 3), np.uint8)).save(tmp_path / "b.jpg")
-    rec = Reconstructor(path)
+    rec = Reconstructor(ReconstructConfig(checkpoint=path))
     res = rec.reconstruct([tmp_path / "g.png", tmp_path / "b.jpg"])
     assert [(c.width, c.height) for c in res.cameras] == [(50, 30), (20, 70)]
     # the principal point lands at the original image centre (padding undone)
@@ -138,8 +144,8 @@ def test_in_memory_model_matches_checkpoint(setup):
     root, path = setup
     m, _ = ckpt.load_model(path)
     img = [root / "fake-box-000" / "rgb" / "0000.png"]
-    a = Reconstructor(path, merge=False).reconstruct(img)
-    b = Reconstructor(model=m, merge=False).reconstruct(img)
+    a = Reconstructor(ReconstructConfig(checkpoint=path, merge=False)).reconstruct(img)
+    b = Reconstructor(ReconstructConfig(merge=False), model=m).reconstruct(img)
     assert torch.equal(a.pixel_gaussians.means, b.pixel_gaussians.means)
     assert dataclasses.is_dataclass(a)
 
@@ -149,11 +155,11 @@ def test_add_views_one_at_a_time_matches_all_at_once(setup):
     after adding k views one by one equals reconstructing the k views at once (tolerance: float round-off)."""
     root, path = setup
     imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
-    inc = Reconstructor(path)
+    inc = Reconstructor(ReconstructConfig(checkpoint=path))
     inc.reconstruct(imgs[:1])
     for img in imgs[1:]:
         res_inc = inc.add_views([img])
-    res_all = Reconstructor(path).reconstruct(imgs)
+    res_all = Reconstructor(ReconstructConfig(checkpoint=path)).reconstruct(imgs)
     assert len(res_inc.gaussians) == len(res_all.gaussians)
     torch.testing.assert_close(res_inc.gaussians.means, res_all.gaussians.means, atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(res_inc.cam0_from_cam, res_all.cam0_from_cam, atol=1e-5)
@@ -177,7 +183,7 @@ def test_same_image_twice_registers_onto_itself(setup):
 def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
     root, path = setup
     imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
-    reconstruct_files(imgs, tmp_path, path, outputs=("gaussians",))
+    reconstruct_files(imgs, tmp_path, ReconstructConfig(checkpoint=path, outputs=("gaussians",)))
     report = json.loads((tmp_path / "report.json").read_text())
     assert [a["view"] for a in report["alignment"]] == [0, 1, 2]
     assert all(0 <= v < 3 for v in report["views_left_out"])
@@ -199,12 +205,12 @@ def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
         model.pixel_out.bias[7] = 3.0
     seen = []
     model.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape[0] * args[0].shape[1]))
-    inc = Reconstructor(model=model, incremental=True)
+    inc = Reconstructor(ReconstructConfig(incremental=True), model=model)
     inc.reconstruct(imgs[:1])
     for img in imgs[1:]:
         res_inc = inc.add_views([img])
     assert seen == [1, 1, 1]  # one image per call, never the earlier ones again
-    once = Reconstructor(model=model, incremental=True)
+    once = Reconstructor(ReconstructConfig(incremental=True), model=model)
     res_all = once.reconstruct(imgs)
     # the same placement of every view. Not compared as matrices: this untrained model predicts a flat square
     # for every view, which a 180-degree turn maps onto itself with a zero residual too, so the two runs may
@@ -225,7 +231,7 @@ def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
     with pytest.raises(ValueError, match="incremental"):
         inc.add_views([imgs[0]], cam0_from_cam=np.repeat(np.eye(4)[None], 4, 0))
     # unmerged: every view so far, pruned as the joint path writes it
-    raw = Reconstructor(model=model, incremental=True, merge=False)
+    raw = Reconstructor(ReconstructConfig(incremental=True, merge=False), model=model)
     raw.reconstruct(imgs[:1])
     r3 = raw.add_views(imgs[1:])
     assert not r3.merged and set(r3.gaussians.view_index.tolist()) >= {0, 1, 2}
@@ -261,7 +267,7 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
             "cameras",
             "--poses",
             str(obj / "cameras.json"),
-            "--poses-scale",
+            "--pose-scale",
             "1",
         ]
     )
@@ -280,7 +286,11 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
     ns = dataset_format.transforms_json(cams, {i: {"rgb": str(obj / f["rgb"])} for i, f in enumerate(files)})
     dataset_format.write_json_atomic(tmp_path / "transforms.json", ns)
     reconstruct_files(
-        imgs, tmp_path / "auto", path, outputs=("gaussians",), poses=tmp_path / "transforms.json", pose_scale=None
+        imgs,
+        tmp_path / "auto",
+        ReconstructConfig(
+            checkpoint=path, outputs=("gaussians",), poses=tmp_path / "transforms.json", pose_scale="auto"
+        ),
     )
     s = json.loads((tmp_path / "auto" / "report.json").read_text())["poses"]["pose_scale"]
     assert np.isfinite(s) and s > 0
@@ -290,8 +300,10 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
         == 2
     )
     assert "meta.json: neither a polysense cameras.json" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        cli_main([*imgs, "-o", str(tmp_path / "bad"), "--poses", str(obj / "cameras.json"), "--poses-scale", "-1"])
+    assert (
+        cli_main([*imgs, "-o", str(tmp_path / "bad"), "--poses", str(obj / "cameras.json"), "--pose-scale", "-1"]) == 2
+    )
+    assert "pose_scale must be 'auto' or a positive number" in capsys.readouterr().err
 
 
 def test_mesh_fuses_only_the_reference_depth_with_registered_poses(setup, monkeypatch):

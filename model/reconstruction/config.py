@@ -1,0 +1,165 @@
+"""The settings of one reconstruction: :class:`ReconstructConfig`, composed of the stage configs.
+
+One frozen dataclass is the single spelling of every reconstruction setting: :class:`Reconstructor` and
+:func:`reconstruct_files` take it, ``polysense reconstruct`` is generated from it (cli/reconstruct.py),
+``polysense eval`` nests it (``EvalConfig.reconstruct``), the model worker builds it from a request, and
+``report.json`` records it (:meth:`ReconstructConfig.to_dict`; :meth:`ReconstructConfig.from_dict` reads it
+back). No torch here: the stage configs live beside their stages and import numpy and scipy only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+from polysense.model.reconstruction.hull_fusion import HullFusionConfig
+from polysense.model.reconstruction.mesh_extract import MeshConfig
+from polysense.model.reconstruction.reference_view import ReferenceConfig
+from polysense.model.reconstruction.view_alignment import AlignConfig
+
+OutputKind = Literal["gaussians", "mesh", "cameras"]
+OUTPUT_KINDS: tuple[OutputKind, ...] = ("gaussians", "mesh", "cameras")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReconstructConfig:
+    """Every setting of a reconstruction. Defaults are the shipped behaviour (measured in docs/model_training.md)."""
+
+    checkpoint: Path | None = None
+    """Model weights (.safetensors + .json); None = the shipped checkpoint (model/checkpoints/)."""
+    device: str = "cpu"
+    """Torch device of the network."""
+    merge: bool = True
+    """Merge Gaussians across views (model/reconstruction/merge.py); off: the pruned pixel-aligned set."""
+    max_gaussians: int | None = None
+    """Cap on the written Gaussian count (None: no cap)."""
+    reference: Literal["consensus", "first"] = "consensus"
+    """Output frame (joint path without given poses): "consensus" picks the view whose single-view reconstruction
+    is the most self-consistent, closest to the other views' and to that of its own mirrored image
+    (model/reconstruction/reference_view.py); "first" keeps the first input. With given poses, with one view and
+    in the incremental mode it is always the first."""
+    align_views: bool = True
+    """Re-estimate views 1..V-1's poses by registering their own-frame points (model/reconstruction/view_alignment.py)."""
+    consistency_footprints: float = 1.0
+    """Before merging, drop Gaussians of views >= 1 farther than this many footprints from view 0's and the
+    query Gaussians (merge.consistency_filter; 0 disables). Applies to registered (estimated) poses only: with
+    given poses the silhouette carving does this job better (measured, docs/model_training.md). 1.0 chosen on
+    data/eval: F@0.05 at 1/2/4/8 views 0.656/0.650/0.656/0.652 and 1.55x the 1-view count at 8 views, against
+    0.656/0.644/0.650/0.641 and 2.19x at 2.0 (0.5: 0.656/0.652/0.654/0.656, 1.23x, but mesh F@0.05 at 8 views
+    0.464 against 0.474 at 1.0 and 0.494 at 2.0)."""
+    carve_dilate_px: int | None = 2
+    """Multi-view silhouette carving before merging, with given poses only (model/reconstruction/silhouette.py):
+    Gaussians that project onto the predicted background of another view, its mask grown by this many pixels,
+    are dropped; so are views that registration could not place (``trusted`` False). None disables both. With
+    ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
+    docs/fusion_sweep.sh); with registered poses it lowered it (misregistered views carve away true surface)."""
+    fuse_into_hull: bool = True
+    """With given poses and two or more views, move each view's point map into the visual hull of the other
+    views' predicted masks (``hull_fusion``) instead of carving by it; False restores the silhouette carving."""
+    incremental: bool = False
+    """Views run through the network one at a time (each a single-view input; view 0's pass gives the query
+    Gaussians), so ``add_views`` costs only the new views: network, registration of the new views against view
+    0, the queries and the views placed so far, the consistency filter, and an
+    :class:`~polysense.model.reconstruction.merge.IncrementalMerger` update. The joint default lets views attend
+    to each other: measured +0.005 F@0.05 at 8 views on data/test (0.674 against 0.669), at the cost of
+    rerunning every view on each call. Registered poses only (given poses need the joint path)."""
+    outputs: tuple[OutputKind, ...] = OUTPUT_KINDS
+    """Files :func:`reconstruct_files` writes: any of gaussians (gaussians.ply), mesh (mesh.glb / mesh.ply),
+    cameras (cameras.json); report.json always."""
+    poses: Path | None = None
+    """Known poses of the images: a polysense cameras.json or a nerfstudio transforms.json (images matched by
+    path, then file name; model/reconstruction/known_poses.py); they replace the registration. None: pose-free."""
+    pose_scale: float | Literal["auto"] = 1.0
+    """Factor on the given poses' translations: 1 when they are in the dataset's units (normalized objects,
+    largest side 1: the model predicts at that scale), a number for other units, or "auto" (fitted to the
+    predicted silhouettes; measured to cost F-score, see model/reconstruction/known_poses.py)."""
+    align: AlignConfig = AlignConfig()
+    """Registration settings (model/reconstruction/view_alignment.py)."""
+    reference_view: ReferenceConfig = ReferenceConfig()
+    """Reference-view choice settings (model/reconstruction/reference_view.py)."""
+    hull_fusion: HullFusionConfig = HullFusionConfig()
+    """Hull fusion settings (model/reconstruction/hull_fusion.py; used when ``fuse_into_hull``)."""
+    mesh: MeshConfig = MeshConfig()
+    """TSDF mesh settings (model/reconstruction/mesh_extract.py); ``mesh.watertight`` closes the mesh."""
+
+    def __post_init__(self) -> None:
+        for name in ("checkpoint", "poses"):  # str paths accepted, stored as Path
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                object.__setattr__(self, name, Path(value))
+        bad: list[str] = []
+        if self.reference not in ("consensus", "first"):
+            bad.append(f"reference must be 'consensus' or 'first', got {self.reference!r}")
+        unknown = [o for o in self.outputs if o not in OUTPUT_KINDS]
+        if unknown or not self.outputs:
+            bad.append(f"outputs must be a non-empty subset of {', '.join(OUTPUT_KINDS)}, got {list(self.outputs)}")
+        if self.pose_scale != "auto" and not (
+            isinstance(self.pose_scale, (int, float)) and math.isfinite(self.pose_scale) and self.pose_scale > 0
+        ):
+            bad.append(f"pose_scale must be 'auto' or a positive number, got {self.pose_scale!r}")
+        if self.max_gaussians is not None and self.max_gaussians < 1:
+            bad.append(f"max_gaussians must be positive or None, got {self.max_gaussians}")
+        if not self.consistency_footprints >= 0:
+            bad.append(f"consistency_footprints must be >= 0, got {self.consistency_footprints}")
+        if self.carve_dilate_px is not None and self.carve_dilate_px < 0:
+            bad.append(f"carve_dilate_px must be >= 0 or None, got {self.carve_dilate_px}")
+        if bad:
+            raise ValueError("ReconstructConfig: " + "; ".join(bad))
+
+    @property
+    def fitted_pose_scale(self) -> float | None:
+        """``pose_scale`` as :meth:`Reconstructor.reconstruct` takes it (None: fit it)."""
+        return None if self.pose_scale == "auto" else float(self.pose_scale)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready nested dict (paths as strings, tuples as lists)."""
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ReconstructConfig:
+        """The config of :meth:`to_dict`'s output (or any subset of its keys; the rest keep their defaults).
+        Unknown keys raise ValueError naming them."""
+        return _from_dict(cls, data, "ReconstructConfig")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return str(x) if isinstance(x, Path) else x
+
+
+def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; expected a subset of {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {name: _coerce(hints[name], value, f"{where}.{name}") for name, value in data.items()}
+    return cls(**kwargs)
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    """JSON value -> the field's type: nested dataclasses, tuples and paths (None passes where allowed)."""
+    if value is None:
+        return None
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        for arg in (a for a in args if a is not type(None)):
+            if dataclasses.is_dataclass(arg) or arg in (Path, tuple) or typing.get_origin(arg) is tuple:
+                return _coerce(arg, value, where)
+        return value
+    if dataclasses.is_dataclass(tp):
+        return _from_dict(tp, value, where)
+    if tp is Path:
+        return Path(value)
+    if typing.get_origin(tp) is tuple:
+        return tuple(value)
+    return value

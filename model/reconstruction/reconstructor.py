@@ -1,0 +1,560 @@
+"""The :class:`Reconstructor`: images -> Gaussians (merged and pixel-aligned), cameras and per-view maps.
+
+Stages of :meth:`Reconstructor.add_views`: with two or more views and no given poses, the reference view
+(model/reconstruction/reference_view.py: every view reconstructed alone and mirrored, the most self-consistent
+one becomes the output frame and the network's first view) -> network (own-frame geometry per view, poses,
+queries) -> poses of the other views by test-time registration (model/reconstruction/view_alignment.py;
+skipped when ``cam0_from_cam`` is given) -> views registration could not place are left out of merging and the
+mesh -> with given poses, hull fusion (model/reconstruction/hull_fusion.py) or silhouette carving
+(model/reconstruction/silhouette.py); with registered poses, the cross-view consistency filter
+(merge.consistency_filter) -> merging (model/reconstruction/merge.py). The network sees the views in its own
+order (the reference first); the result is put back in input order once, at the end
+(:meth:`Reconstructor._in_input_order`). ``ReconstructConfig(incremental=True)`` runs each view through the
+network alone, so ``add_views`` processes only the new views. Every setting is a field of
+:class:`~polysense.model.reconstruction.config.ReconstructConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import zlib
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from polysense.core import frames
+from polysense.core.cameras import Camera
+from polysense.model import checkpoint as ckpt
+from polysense.model.gaussians import GaussianSet
+from polysense.model.network import (
+    ModelConfig,
+    ReconNet,
+    ReconOutput,
+    concat_views,
+    forward_views_separately,
+    pixel_gaussian_set,
+    with_poses,
+)
+from polysense.model.reconstruction import known_poses
+from polysense.model.reconstruction.config import ReconstructConfig
+from polysense.model.reconstruction.hull_fusion import fuse_into_hull
+from polysense.model.reconstruction.result import Result
+from polysense.model.reconstruction.views import ImageInput, PreparedView, prepare_view
+
+Progress = Callable[[str, float], None]
+UNMERGED_MIN_OPACITY = 0.02
+_MIN_CARVE_PIXELS = 10
+
+
+class Reconstructor:
+    """Holds a loaded model; ``reconstruct(images)`` runs it, ``add_views(images)`` extends the last result."""
+
+    def __init__(self, config: ReconstructConfig | None = None, *, model: ReconNet | None = None) -> None:
+        """``config``: every setting (None: the defaults); the network is loaded from ``config.checkpoint`` on
+        ``config.device`` unless ``model`` is given (then ``config.checkpoint`` is only what reports name)."""
+        if config is not None and not isinstance(config, ReconstructConfig):
+            raise TypeError(
+                "Reconstructor takes a ReconstructConfig (model/reconstruction/config.py), e.g. "
+                f"Reconstructor(ReconstructConfig(checkpoint=...)); got {type(config).__name__}"
+            )
+        self.config = config or ReconstructConfig()
+        """The settings (frozen); :meth:`with_config` gives a Reconstructor with others on the same network."""
+        if model is not None:
+            self.model, self.cfg = model.eval(), model.cfg
+        else:
+            self.model, self.cfg = ckpt.load_model(self.config.checkpoint, self.config.device)
+        self.device = torch.device(self.config.device)
+        self.reference_info: dict = {}
+        """The last choice (report.json's ``reference``): the chosen input view and, per view, its foreground
+        pixels, mean shape distance to the other candidates and mirror distance (None: not a candidate)."""
+        self._own: ReconOutput | None = None  # incremental state: own-frame outputs of all views so far
+        self._poses: np.ndarray | None = None
+        self._merger = None
+        self.alignment_info: list[dict] = []
+        """Per input view (input order): how it was placed (method, score, silhouette cost, trusted)."""
+        self.views: list[PreparedView] = []
+        """The prepared input views so far, in input order."""
+
+    def with_config(self, config: ReconstructConfig) -> Reconstructor:
+        """A Reconstructor with ``config`` on this one's network (no reload; ``config.checkpoint`` and
+        ``config.device`` are not looked at), with no views yet."""
+        return Reconstructor(config, model=self.model)
+
+    @property
+    def model_config(self) -> ModelConfig:
+        return self.cfg
+
+    def reconstruct(
+        self,
+        images: Sequence[ImageInput],
+        progress: Progress | None = None,
+        cam0_from_cam: np.ndarray | None = None,
+        pose_scale: float | None = 1.0,
+    ) -> Result:
+        """Reconstruct from these images; forgets earlier views. The output frame is the reference view's (see
+        the ``reference`` attribute; the first image with ``reference="first"`` or given poses).
+
+        ``cam0_from_cam`` [V,4,4] (optional): known relative poses (OpenCV; model/reconstruction/known_poses.py reads them
+        from a file); they replace the network's poses and the registration. The evaluation uses it for its
+        ground-truth-pose upper bound (``--oracle-poses``). ``pose_scale`` multiplies their translations:
+        1.0 when they are in the dataset's units (normalized objects, largest side 1: the model predicts at
+        that scale), None to fit it (:func:`polysense.model.reconstruction.known_poses.fit_translation_scale`)."""
+        if len(images) == 0:
+            raise ValueError("model/reconstruction/reconstruct.py: reconstruct needs at least one image")
+        self.views = []
+        self._own = self._poses = self._merger = None
+        return self.add_views(images, progress, cam0_from_cam, pose_scale)
+
+    def add_views(
+        self,
+        images: Sequence[ImageInput],
+        progress: Progress | None = None,
+        cam0_from_cam: np.ndarray | None = None,
+        pose_scale: float | None = 1.0,
+    ) -> Result:
+        """Add views and return the updated reconstruction (view 0 stays the reference frame).
+
+        The network attends jointly over all views, so it reruns on every view so far; merging then runs on
+        the new pixel set. (Hook for incremental merging: see polysense.model.reconstruction.merge.IncrementalMerger.)
+        ``cam0_from_cam``: known poses of *all* views so far (see :meth:`reconstruct`).
+        """
+        progress = progress or (lambda stage, frac: None)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        progress("load_images", 0.0)
+        start = len(self.views)
+        for i, img in enumerate(images):
+            self.views.append(prepare_view(img, self.cfg.image_size, start + i))
+            progress("load_images", (i + 1) / len(images))
+        timings["load_images"] = time.perf_counter() - t0
+        if self.config.incremental:
+            if cam0_from_cam is not None:
+                raise ValueError(
+                    "model/reconstruction/reconstruct.py: incremental=True registers the views; give known poses "
+                    "to a Reconstructor with incremental=False"
+                )
+            return self._add_incremental(start, progress, timings)
+
+        order = np.arange(len(self.views))
+        self.reference_info = {}
+        self.alignment_info = []
+        if self.config.reference == "consensus" and cam0_from_cam is None and len(self.views) > 1:
+            t0 = time.perf_counter()
+            progress("reference_view", 0.0)
+            order = self._consensus_order()
+            timings["reference_view"] = time.perf_counter() - t0
+            progress("reference_view", 1.0)
+        result, info = self._add_joint([self.views[i] for i in order], progress, timings, cam0_from_cam, pose_scale)
+        # the one permutation back: network row k is input order[k]
+        self.alignment_info = [{**rec, "view": int(order[rec["view"]])} for rec in info]
+        return self._in_input_order(result, order)
+
+    def _consensus_order(self) -> np.ndarray:
+        """Network order with the consensus reference first (the others keep their input order)."""
+        from polysense.model.reconstruction import reference_view as rv
+
+        cfg = self.config.reference_view
+        x = self._network_input(self.views)[0]  # [V, C, S, S]
+        v = len(self.views)
+        with torch.inference_mode():  # every view alone, and mirrored left-right: [2V, 1, ...]
+            single = self.model(torch.cat([x, torch.flip(x, dims=[-1])])[:, None])
+        fg_px = [int((single.fg_prob[b, 0] > 0.5).sum()) for b in range(v)]
+        cand = rv.candidate_views(np.asarray(fg_px), cfg)
+
+        def merged(b: int) -> GaussianSet:
+            g, _ = self._merge(
+                pixel_gaussian_set(single, b).detach().to("cpu"),
+                lambda s, f: None,
+                self.config.consistency_footprints,
+                {},
+            )
+            return g
+
+        clouds, mirror = [], []
+        for b in (int(c) for c in cand):
+            g, g_mirrored = merged(b), merged(b + v)
+            means, weights = g.means.double().numpy(), g.opacities.double().numpy()
+            rng = np.random.default_rng(zlib.crc32(means.tobytes()))  # seeded by content: input order does not matter
+            try:
+                clouds.append(rv.normalized_cloud(means, weights, cfg.max_points, rng))
+            except ValueError:
+                clouds.append(None)
+            mirror.append(rv.mirror_distance(means, weights, g_mirrored.means.double().numpy()))
+        D = rv.distance_matrix(clouds, cfg)
+        r = int(cand[rv.choose_reference(D, np.asarray(fg_px)[cand], np.asarray(mirror))])
+        mean_d = np.full(v, np.nan)
+        mean_d[cand] = D.sum(1) / max(len(cand) - 1, 1)
+        mirror_all = np.full(v, np.nan)
+        mirror_all[cand] = mirror
+
+        def rounded(a):
+            return [None if not np.isfinite(x) else round(float(x), 5) for x in a]
+
+        self.reference_info = {
+            "reference_view": r,
+            "foreground_px": fg_px,
+            "mean_shape_distance": rounded(mean_d),
+            "mirror_distance": rounded(mirror_all),
+        }
+        return np.array([r] + [i for i in range(v) if i != r])
+
+    def _add_joint(
+        self,
+        views: list[PreparedView],
+        progress: Progress,
+        timings: dict[str, float],
+        cam0_from_cam: np.ndarray | None,
+        pose_scale: float | None,
+    ) -> tuple[Result, list[dict]]:
+        """The joint path of :meth:`add_views` on ``views`` in network order (the reference first). Returns the
+        result and the per-view placement records, both in network order."""
+        v = len(views)
+        t0 = time.perf_counter()
+        progress("network", 0.0)
+        with torch.inference_mode():
+            out = self.model(self._network_input(views))
+        timings["network"] = time.perf_counter() - t0
+        progress("network", 1.0)
+        info: list[dict] = []
+        if cam0_from_cam is not None:
+            T = np.asarray(cam0_from_cam, np.float64)
+            if T.shape != (v, 4, 4):
+                raise ValueError(
+                    f"model/reconstruction/reconstructor.py: cam0_from_cam must be [{v}, 4, 4], got {T.shape}"
+                )
+            t0 = time.perf_counter()
+            scale, disagreement = _pose_scale(out, T) if pose_scale is None else (float(pose_scale), None)
+            timings["pose_scale"] = time.perf_counter() - t0
+            out = with_poses(out, torch.from_numpy(known_poses.scale_translations(T, scale))[None])
+            info = [
+                {
+                    "view": i,
+                    "method": "given",
+                    "trusted": True,
+                    "pose_scale": scale,
+                    **({"silhouette_cost": disagreement} if disagreement is not None else {}),
+                }
+                for i in range(v)
+            ]
+        elif self.config.align_views and v > 1:
+            t0 = time.perf_counter()
+            progress("align_views", 0.0)
+            out, info = _realign_views(out, self.config.align)
+            timings["align_views"] = time.perf_counter() - t0
+            progress("align_views", 1.0)
+        trusted = _trusted(info, v)
+
+        fuse = cam0_from_cam is not None and v > 1 and self.config.fuse_into_hull
+        if fuse:
+            t0 = time.perf_counter()
+            out, hull_keep = self._fuse_into_hull(out)
+            timings["hull_fusion"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
+        timings["pixel_set"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        given = cam0_from_cam is not None
+        usable = pixel_set if trusted.all() else _trusted_only(pixel_set, trusted)  # unplaced views add nothing
+        if fuse:
+            carved = pixel_set.index(hull_keep)
+        else:
+            carving = v > 1 and self.config.carve_dilate_px is not None and given
+            carved = self._carve(usable, out, trusted) if carving else usable
+        timings["carve"] = time.perf_counter() - t0
+        consistency = 0.0 if given else self.config.consistency_footprints
+        gaussians, merged = self._merge(carved, progress, consistency, timings)
+        result = self._result(out, views, trusted, gaussians, pixel_set, merged, timings, given)
+        return result, info
+
+    def _network_input(self, views: list[PreparedView]) -> torch.Tensor:
+        x = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2)[None]  # [1, V, 3, S, S]
+        if self.cfg.in_channels > 3:
+            x = torch.cat([x, torch.zeros(1, x.shape[1], self.cfg.in_channels - 3, *x.shape[3:])], 2)
+        return x.to(self.device)
+
+    def _add_incremental(self, start: int, progress: Progress, timings: dict[str, float]) -> Result:
+        """:meth:`add_views` with ``incremental``: only views ``start ..`` go through the network and the
+        registration; their Gaussians are filtered against view 0 + queries and folded into the merged set."""
+        from polysense.model.reconstruction.merge import (
+            IncrementalMerger,
+            MergeConfig,
+            consistency_filter,
+            prune_gaussians,
+        )
+
+        t0 = time.perf_counter()
+        progress("network", 0.0)
+        with torch.inference_mode():
+            new = forward_views_separately(self.model, self._network_input(self.views[start:]))
+        own = new if self._own is None else concat_views([self._own, new])
+        self._own = own
+        timings["network"] = time.perf_counter() - t0
+        progress("network", 1.0)
+        v = len(self.views)
+        t0 = time.perf_counter()
+        if (
+            v > 1 and self.config.align_views
+        ):  # own's poses are the identity (concat_views): the network-pose hypothesis
+            prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
+            out, info = _realign_views(
+                own,
+                self.config.align,
+                start=max(start, 1),
+                fixed_poses=prev,
+                fixed_trusted=_trusted(self.alignment_info, v),
+                view_seed=0,
+            )
+        else:
+            out, info = own, [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
+        self._poses = out.cam0_from_cam[0].double().cpu().numpy()
+        old = {rec["view"]: rec for rec in self.alignment_info}
+        self.alignment_info = [old[r["view"]] if r.get("method") == "fixed" and r["view"] in old else r for r in info]
+        timings["align_views"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
+        timings["pixel_set"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        vi = pixel_set.view_index
+        trusted = _trusted(self.alignment_info, v)
+        if not self.config.merge:  # the unmerged output of every view so far, as the joint path writes it
+            gaussians, _ = self._merge(_trusted_only(pixel_set, trusted), progress, 0.0, timings)
+            return self._result(out, self.views, trusted, gaussians, pixel_set, False, timings)
+        progress("merge", 0.0)
+        mcfg = MergeConfig(max_count=self.config.max_gaussians)
+        footprints = self.config.consistency_footprints
+        is_new = (vi >= start) | ((vi < 0) & (start == 0))  # queries arrive with view 0
+        fresh = prune_gaussians(_trusted_only(pixel_set.index(is_new), trusted), mcfg)
+        if start > 0 and footprints > 0:  # against view 0 + queries, as in the joint path
+            ref = prune_gaussians(pixel_set.index(vi <= 0), mcfg)
+            both = consistency_filter(GaussianSet.cat([ref, fresh]), footprints)
+            fresh = both.index(both.view_index >= start)
+        elif footprints > 0:
+            fresh = consistency_filter(fresh, footprints)
+        timings["consistency_filter"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if self._merger is None:
+            self._merger = IncrementalMerger(mcfg)
+        gaussians = self._merger.add(fresh)
+        timings["merge"] = time.perf_counter() - t0
+        progress("merge", 1.0)
+        return self._result(out, self.views, trusted, gaussians, pixel_set, True, timings)
+
+    def _result(
+        self,
+        out: ReconOutput,
+        views: list[PreparedView],
+        trusted: np.ndarray,
+        gaussians: GaussianSet,
+        pixel_set: GaussianSet,
+        merged: bool,
+        timings: dict[str, float],
+        poses_given: bool = False,
+    ) -> Result:
+        """The Result of ``out``, in the order of ``views`` (the network's rows); ``trusted`` [V] per row."""
+        S = self.cfg.image_size
+        cam0_from_cam = out.cam0_from_cam[0].double().cpu().numpy()
+        K_model = model_intrinsics(out)
+        cams = []
+        for v, pv in enumerate(views):
+            K_orig = frames.crop_K(frames.scale_K(K_model[v], pv.side / S, pv.side / S), pv.pad_left, pv.pad_top)
+            R = cam0_from_cam[v, :3, :3]
+            U, _, Vt = np.linalg.svd(R)  # re-orthonormalize (float32 network output)
+            T = cam0_from_cam[v].copy()
+            T[:3, :3] = U @ Vt
+            cams.append(Camera(K_orig, T, pv.width, pv.height))
+        depth = out.points_own[0, ..., 2].double().cpu().numpy()  # [V, S, S] z in each view's own camera
+        return Result(
+            gaussians=gaussians,
+            pixel_gaussians=pixel_set,
+            cameras=cams,
+            K_model_px=K_model,
+            cam0_from_cam=cam0_from_cam,
+            depth_z=depth.astype(np.float32),
+            fg_prob=out.fg_prob[0].float().cpu().numpy(),
+            normals_cam0=out.normals_cam0[0].float().cpu().numpy(),
+            colors_rgb=np.stack([v.image for v in views]).astype(np.float32),
+            merged=merged,
+            timings_s=timings,
+            output=out,
+            view_trusted=trusted,
+            poses_given=poses_given,
+        )
+
+    @staticmethod
+    def _in_input_order(result: Result, order: np.ndarray) -> Result:
+        """``result`` (rows in network order: row k is input ``order[k]``) with its per-view fields and the
+        Gaussians' view indices in input order; ``input_order`` records ``order``."""
+        if bool((np.asarray(order) == np.arange(len(order))).all()):
+            return result
+        inv = np.argsort(order)
+        return dataclasses.replace(
+            result,
+            gaussians=_relabel_views(result.gaussians, order),
+            pixel_gaussians=_relabel_views(result.pixel_gaussians, order),
+            cameras=[result.cameras[k] for k in inv],
+            K_model_px=result.K_model_px[inv],
+            cam0_from_cam=result.cam0_from_cam[inv],
+            depth_z=result.depth_z[inv],
+            fg_prob=result.fg_prob[inv],
+            normals_cam0=result.normals_cam0[inv],
+            colors_rgb=result.colors_rgb[inv],
+            view_trusted=result.view_trusted[inv],
+            input_order=np.asarray(order),
+        )
+
+    def _fuse_into_hull(self, out: ReconOutput) -> tuple[ReconOutput, torch.Tensor]:
+        """Known poses: each view's point map moved along its pixel rays into the visual hull of the other views'
+        predicted masks (model/reconstruction/hull_fusion.py; Gaussian scales follow the distance). Returns the
+        fused output and keep [V*H*W + Q] in ``pixel_gaussian_set`` order: foreground pixels whose ray misses
+        the hull, background pixels and query Gaussians outside it are dropped (views with an almost empty
+        predicted mask do not vote)."""
+        v, H, W = out.points_own.shape[1:4]
+        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
+        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)
+        slot = np.full(v, -1)
+        slot[views] = np.arange(len(views))
+        src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
+        means = np.concatenate(
+            [out.points_cam0[0].double().cpu().numpy().reshape(-1, 3), out.query_means[0].double().cpu().numpy()]
+        )
+        src = np.concatenate([src, np.full(out.query_means.shape[1], -1)])
+        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
+        _, keep, ratio = fuse_into_hull(
+            means, src, T, model_intrinsics(out)[views], fg_all[views], self.config.hull_fusion
+        )
+        r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
+        fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
+        return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
+
+    def _carve(self, g: GaussianSet, out: ReconOutput, trusted: np.ndarray) -> GaussianSet:
+        """Drop untrusted views' Gaussians, then everything outside a trusted view's (grown) silhouette (views
+        with an almost empty predicted mask, e.g. a black image, do not vote)."""
+        from polysense.model.reconstruction.silhouette import silhouette_keep
+
+        v = out.points_own.shape[1]
+        view = g.view_index.cpu().numpy()
+        keep = (view < 0) | trusted[np.clip(view, 0, v - 1)]
+        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
+        votes = trusted & (fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)  # an empty mask would erase everything
+        views = np.flatnonzero(votes)
+        fg = fg_all[views]
+        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
+        K = model_intrinsics(out)[views]
+        src = np.full(len(view), -2)  # index into `views` (-1: queries, -2: a dropped view)
+        for j, vi in enumerate(views):
+            src[view == vi] = j
+        src[view < 0] = -1
+        keep &= silhouette_keep(
+            g.means.double().cpu().numpy(), T, K, fg, src, dilate_px=int(self.config.carve_dilate_px)
+        )
+        return g.index(torch.from_numpy(keep))
+
+    def _merge(
+        self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float, timings: dict[str, float]
+    ) -> tuple[GaussianSet, bool]:
+        """Prune + consistency filter (``timings["consistency_filter"]``), then merging (``timings["merge"]``);
+        with merging off or unavailable, the pruned pixel-aligned set (all of it in ``timings["merge"]``)."""
+        t0 = time.perf_counter()
+        progress("merge", 0.0)
+        try:
+            from polysense.model.reconstruction.merge import MergeConfig, apply_budget, merge_gaussians
+        except ImportError:
+            merge_gaussians = None
+        if self.config.merge and merge_gaussians is not None:
+            from polysense.model.reconstruction.merge import consistency_filter, prune_gaussians
+
+            mcfg = MergeConfig(max_count=self.config.max_gaussians)
+            pruned = prune_gaussians(
+                pixel_set, mcfg
+            )  # transparent background pixels first: the filter's kd-tree is the cost
+            consistent = consistency_filter(pruned, consistency_footprints) if consistency_footprints > 0 else pruned
+            timings["consistency_filter"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            g = merge_gaussians(consistent, mcfg)
+            timings["merge"] = time.perf_counter() - t0
+            progress("merge", 1.0)
+            return g, True
+        g = pixel_set.index(pixel_set.opacities >= UNMERGED_MIN_OPACITY)
+        budget = self.config.max_gaussians
+        if budget is not None and len(g) > budget:
+            if merge_gaussians is not None:
+                g = apply_budget(g, budget)
+            else:
+                g = g.index(torch.argsort(g.opacities * g.confidence, descending=True)[:budget])
+        timings["merge"] = time.perf_counter() - t0
+        progress("merge", 1.0)
+        return g, False
+
+
+def _trusted(info: list[dict], v: int) -> np.ndarray:
+    """[V] bool from placement records (views without a record are trusted)."""
+    trusted = np.ones(v, bool)
+    for rec in info:
+        trusted[rec["view"]] = rec.get("trusted", True)
+    return trusted
+
+
+def _trusted_only(g: GaussianSet, trusted: np.ndarray) -> GaussianSet:
+    """``g`` without the Gaussians of views registration could not place (query Gaussians stay)."""
+    keep = torch.from_numpy(trusted)
+    vi = g.view_index
+    return g.index((vi < 0) | keep[vi.clamp_min(0)])
+
+
+def _relabel_views(g: GaussianSet, order: np.ndarray) -> GaussianSet:
+    """``g`` with view indices from network rows to input indices (query Gaussians keep -1)."""
+    vi = g.view_index
+    lut = torch.as_tensor(np.asarray(order), dtype=vi.dtype, device=vi.device)
+    return dataclasses.replace(g, view_index=torch.where(vi >= 0, lut[vi.clamp_min(0)], vi))
+
+
+def _realign_views(out: ReconOutput, cfg=None, **incremental) -> tuple[ReconOutput, list[dict]]:
+    """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along).
+    ``incremental``: align_views's start / fixed_poses / fixed_trusted / view_seed (the incremental mode)."""
+    from polysense.model.reconstruction.view_alignment import AlignConfig, align_views
+
+    T_pred = out.cam0_from_cam[0].double().cpu().numpy()  # [V, 4, 4]
+    own = out.points_own[0].double().cpu().numpy()  # [V, H, W, 3]
+    cfg = cfg or AlignConfig()
+    q_keep = out.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
+    T_new, info = align_views(
+        own,
+        out.fg_prob[0].cpu().numpy(),
+        T_pred,
+        out.query_means[0].double().cpu().numpy()[q_keep],
+        cfg=cfg,
+        K_px=model_intrinsics(out),
+        **incremental,
+    )
+    return with_poses(out, torch.from_numpy(T_new)[None]), info
+
+
+def _pose_scale(out: ReconOutput, cam0_from_cam: np.ndarray) -> tuple[float, float]:
+    """Fitted translation scale of given poses (known_poses.fit_translation_scale on the predicted foreground
+    points, view 0's points + the query Gaussians as its reference, masks grown by 1 px as in registration)."""
+    from polysense.model.reconstruction.silhouette import dilate_masks
+    from polysense.model.reconstruction.view_alignment import AlignConfig
+
+    acfg = AlignConfig()
+    own = out.points_own[0].double().cpu().numpy()
+    fg = out.fg_prob[0].cpu().numpy() > acfg.fg_threshold
+    q_keep = out.query_opacity[0].cpu().numpy() >= acfg.query_min_opacity
+    reference = np.concatenate([own[0][fg[0]], out.query_means[0].double().cpu().numpy()[q_keep]])
+    return known_poses.fit_translation_scale(
+        cam0_from_cam,
+        [own[i][fg[i]] for i in range(len(own))],
+        reference,
+        model_intrinsics(out),
+        dilate_masks(fg, acfg.silhouette_dilate_px),
+    )
+
+
+def model_intrinsics(out: ReconOutput, item: int = 0) -> np.ndarray:
+    """Predicted K [V, 3, 3] at the network's pixel grid (fx = fy = focal_frac x width, centred principal point)."""
+    S = out.points_own.shape[-2]
+    focal = out.focal_frac[item].double().cpu().numpy() * S
+    return np.stack([np.array([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1.0]]) for f in focal])
