@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from polysense.core import frames, gaussian_ply
+from polysense.core import dataset_format, frames, gaussian_ply
 
 _DATA_KINDS = ("objects", "meshes", "cameras", "collections", "materials", "node_groups", "images")
 
@@ -39,20 +39,20 @@ def datablock_rollback():
 
 
 def read_cameras_json(path: str | os.PathLike) -> list[dict]:
-    """Parse ``cameras.json`` -> views with ``K`` [3,3], ``world_from_cam`` [4,4] (OpenCV), width, height."""
+    """Parse ``cameras.json`` (polysense.core.dataset_format) -> views with ``K`` [3,3], ``world_from_cam``
+    [4,4] (OpenCV), width, height, checked for what the importer needs."""
     try:
-        doc = json.loads(Path(path).read_text())
-        views = doc["views"]
         out = []
-        for i, v in enumerate(views):
-            K = np.asarray(v["K"], dtype=np.float64)
-            w2c = np.asarray(v["world_from_cam"], dtype=np.float64)
-            width, height = int(v["width"]), int(v["height"])
-            if K.shape != (3, 3) or w2c.shape != (4, 4) or width <= 0 or height <= 0:
-                raise ValueError(f"view {i}: K {K.shape}, world_from_cam {w2c.shape}, size {width}x{height}")
-            if not (np.all(np.isfinite(K)) and np.all(np.isfinite(w2c))) or K[0, 0] <= 0:
+        for i, v in enumerate(dataset_format.parse_camera_file(Path(path), json.loads(Path(path).read_text()))):
+            if v.camera is None:
+                raise ValueError(f"view {i}: no K, width or height")
+            K, world_from_cam = v.camera.K_px, v.world_from_cam
+            width, height = int(v.camera.width), int(v.camera.height)
+            if K.shape != (3, 3) or world_from_cam.shape != (4, 4) or width <= 0 or height <= 0:
+                raise ValueError(f"view {i}: K {K.shape}, world_from_cam {world_from_cam.shape}, size {width}x{height}")
+            if not (np.all(np.isfinite(K)) and np.all(np.isfinite(world_from_cam))) or K[0, 0] <= 0:
                 raise ValueError(f"view {i}: non-finite values or fx <= 0")
-            out.append({"K": K, "world_from_cam": w2c, "width": width, "height": height, "name": v.get("name")})
+            out.append({"K": K, "world_from_cam": world_from_cam, "width": width, "height": height, "name": v.name})
     except (OSError, KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: bad cameras.json: {exc}") from None
     return out

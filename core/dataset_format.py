@@ -13,10 +13,15 @@ Layout (``<root>`` is the dataset folder)::
 
 An object folder is written under ``<root>/.tmp/`` and renamed into place when complete; it is listed in
 the manifest only after the rename, so a listed object is always whole.
+
+This module is the one reader and writer of ``cameras.json`` / ``transforms.json``: :func:`read_camera_file`
+parses either format (the generator's output, a reconstruction's ``cameras.json``, or a user's poses file)
+into :class:`CameraView` records; :func:`read_cameras` is its strict form for an object folder.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -88,13 +93,76 @@ def transforms_json(cameras: list[Camera], view_files: dict[int, dict[str, str]]
     return {"camera_model": "OPENCV", "frames": out_frames}
 
 
-def read_cameras(object_dir: str | os.PathLike) -> tuple[list[Camera], list[dict[str, str]]]:
-    """Cameras and per-view file maps of one object folder."""
-    path = Path(object_dir) / "cameras.json"
+@dataclasses.dataclass(frozen=True)
+class CameraView:
+    """One view of a camera file."""
+
+    world_from_cam: np.ndarray  # [4, 4] OpenCV camera -> world
+    image: str  # the view's image path as written in the file ("" when it names none)
+    camera: Camera | None  # intrinsics and size too, where the file gives them (None: pose only)
+    files: dict[str, str]  # cameras.json: every per-view file; transforms.json: the image's
+    name: str | None = None  # cameras.json's optional view name
+
+
+def read_camera_file(path: str | os.PathLike) -> list[CameraView]:
+    """The views of a polysense ``cameras.json`` (``views``) or a nerfstudio ``transforms.json`` (``frames``,
+    OpenGL camera-to-world, converted to OpenCV). FileNotFoundError when missing, ValueError naming the file
+    and the problem when it is not one of the two."""
+    path = Path(path)
     try:
         data = json.loads(path.read_text())
-        views = data["views"]
-        return [Camera.from_json(v) for v in views], [v.get("files", {}) for v in views]
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"{path}: poses file not found") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a JSON poses file ({exc})") from exc
+    return parse_camera_file(path, data)
+
+
+def parse_camera_file(path: Path, data: object) -> list[CameraView]:
+    """:func:`read_camera_file` on already decoded JSON (``path`` only names the file in errors)."""
+    if isinstance(data, dict) and isinstance(data.get("views"), list):  # polysense cameras.json
+        out = []
+        for k, v in enumerate(data["views"]):
+            try:
+                T = np.asarray(v["world_from_cam"], np.float64)
+                files = dict(v.get("files", {}))
+            except (KeyError, TypeError, AttributeError, ValueError) as exc:
+                raise ValueError(f"{path}: view {k} has no world_from_cam ({exc})") from exc
+            try:
+                camera = Camera.from_json(v) if all(key in v for key in ("K", "width", "height")) else None
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{path}: view {k} has a bad K, width or height ({exc})") from exc
+            out.append(CameraView(T, str(files.get("rgb", "")), camera, files, v.get("name")))
+        return out
+    if isinstance(data, dict) and isinstance(data.get("frames"), list):  # nerfstudio transforms.json
+        out = []
+        for k, f in enumerate(data["frames"]):
+            try:
+                T = frames.world_from_cam_gl_to_cv(np.asarray(f["transform_matrix"], np.float64))
+            except (KeyError, TypeError, AttributeError, ValueError) as exc:
+                raise ValueError(f"{path}: frame {k} has no transform_matrix ({exc})") from exc
+            image = str(f.get("file_path", ""))
+            out.append(CameraView(T, image, _transforms_camera(f, T), {"rgb": image} if image else {}))
+        return out
+    raise ValueError(f"{path}: neither a polysense cameras.json ('views') nor a nerfstudio transforms.json ('frames')")
+
+
+def _transforms_camera(frame: dict, world_from_cam: np.ndarray) -> Camera | None:
+    """A transforms.json frame's camera when it carries per-frame intrinsics (as :func:`transforms_json` writes)."""
+    if not all(k in frame for k in ("fl_x", "fl_y", "cx", "cy", "w", "h")):
+        return None
+    K = np.array([[frame["fl_x"], 0, frame["cx"]], [0, frame["fl_y"], frame["cy"]], [0, 0, 1]], np.float64)
+    return Camera(K, world_from_cam, int(frame["w"]), int(frame["h"]))
+
+
+def read_cameras(object_dir: str | os.PathLike) -> tuple[list[Camera], list[dict[str, str]]]:
+    """Cameras and per-view file maps of one object folder (its cameras.json; every view must have K and size)."""
+    path = Path(object_dir) / "cameras.json"
+    try:
+        views = parse_camera_file(path, json.loads(path.read_text()))
+        if any(v.camera is None for v in views):
+            raise ValueError("a view lacks K, width or height")
+        return [v.camera for v in views], [v.files for v in views]
     except FileNotFoundError:
         raise
     except (KeyError, ValueError, TypeError) as exc:

@@ -28,49 +28,20 @@ numpy only; errors name the file and the problem.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from polysense.core import frames
+from polysense.core import dataset_format, frames
 from polysense.model.reconstruction.view_alignment import silhouette_cost
-
-
-def _frames_of(path: Path, data: object) -> list[tuple[str, np.ndarray]]:
-    """(file path as written, world_from_cam OpenCV [4,4]) per view of either format."""
-    if isinstance(data, dict) and isinstance(data.get("views"), list):  # polysense cameras.json
-        out = []
-        for k, v in enumerate(data["views"]):
-            try:
-                out.append((str(v.get("files", {}).get("rgb", "")), np.asarray(v["world_from_cam"], np.float64)))
-            except (KeyError, TypeError, AttributeError) as exc:
-                raise ValueError(f"{path}: view {k} has no world_from_cam ({exc})") from exc
-        return out
-    if isinstance(data, dict) and isinstance(data.get("frames"), list):  # nerfstudio transforms.json
-        out = []
-        for k, f in enumerate(data["frames"]):
-            try:
-                gl = np.asarray(f["transform_matrix"], np.float64)
-                out.append((str(f.get("file_path", "")), frames.world_from_cam_gl_to_cv(gl)))
-            except (KeyError, TypeError, AttributeError) as exc:
-                raise ValueError(f"{path}: frame {k} has no transform_matrix ({exc})") from exc
-        return out
-    raise ValueError(f"{path}: neither a polysense cameras.json ('views') nor a nerfstudio transforms.json ('frames')")
 
 
 def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     """``world_from_cam`` [V,4,4] (OpenCV) of each image in ``image_paths``, read from ``poses_path``."""
     path = Path(poses_path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise FileNotFoundError(f"{path}: poses file not found") from exc
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a JSON poses file ({exc})") from exc
-    views = _frames_of(path, data)
+    views = [(v.image, v.world_from_cam) for v in dataset_format.read_camera_file(path)]
     for name, T in views:
         if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
             raise ValueError(f"{path}: the pose of {name or 'a view'} is not a finite 4x4 rigid transform")
