@@ -87,8 +87,7 @@ def run(checkpoint: str | None, resolution: int, views: int = 8, reference: str 
                 f"{views} views": imgs[:views],
             }
             out = {}
-            c0w = frames.invert_rigid(cams[0].world_from_cam)
-            gt = np.stack([c0w @ c.world_from_cam for c in cams[:views]])
+            gt = frames.ref_from_cam(cams[0].world_from_cam, np.stack([c.world_from_cam for c in cams[:views]]))
             cases[f"{views} views, ground-truth poses"] = imgs[:views]
             for case, paths in cases.items():
                 r = rec.reconstruct(paths, cam0_from_cam=gt if "ground-truth" in case else None)

@@ -76,7 +76,7 @@ class SyntheticViews:
     @property
     def cam0_from_cam(self) -> np.ndarray:
         """[V,4,4] each camera in the first camera's OpenCV frame (view 0 = identity)."""
-        return frames.invert_rigid(self.world_from_cam[0])[None] @ self.world_from_cam
+        return frames.ref_from_cam(self.world_from_cam[0], self.world_from_cam)
 
 
 def raycast_views(mesh, K_px: np.ndarray, world_from_cam: np.ndarray, width_px: int) -> SyntheticViews:
@@ -144,7 +144,7 @@ def pixel_gaussians_from_views(
             d = d * (1.0 + depth_noise_rel * rng.standard_normal(d.shape))
         K = views.K_px[vi]
         pts_cam = frames.depth_z_to_points_cam_cv(np.where(mask, d, 0.0), K)[mask]
-        cam0_from_cam = cam0_from_world @ views.world_from_cam[vi]
+        cam0_from_cam = frames.ref_from_cam(views.world_from_cam[0], views.world_from_cam[vi])
         pts0 = frames.transform_points(cam0_from_cam, pts_cam)
         n0 = frames.transform_directions(cam0_from_world, views.normals_world[vi][mask].astype(np.float64))
         n0 /= np.linalg.norm(n0, axis=1, keepdims=True)

@@ -99,6 +99,17 @@ def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:
     return out
 
 
+def ref_from_cam(world_from_ref: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+    """Cameras in a reference camera's frame: ``ref_from_cam = inv(world_from_ref) @ world_from_cam``.
+
+    world_from_ref: [4,4] the reference view's pose; world_from_cam: [4,4] or [V,4,4] (all rigid, OpenCV
+    camera axes, the same world). Returns [...,4,4] float64; the reference itself maps to the identity. This is
+    the relative pose every part uses (``cam0_from_cam`` with view 0 as the reference)."""
+    if not hasattr(world_from_cam, "detach"):
+        world_from_cam = np.asarray(world_from_cam, dtype=np.float64)
+    return invert_rigid(world_from_ref) @ world_from_cam
+
+
 def transform_points(a_from_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to points [N,3] -> [N,3]."""
     points_b = np.asarray(points_b, dtype=np.float64)

@@ -46,11 +46,11 @@ def _fallback_camera(scene, gaussians):
     pos = pos.reshape(n, 3).astype(np.float64)
     centre, extent = np.median(pos, 0), np.ptp(pos, 0).max()
     eye = centre - np.array([0.0, 0.0, 2.0 * max(extent, 1e-3)])
-    w2c = frames.look_at_world_from_cam_cv(eye, centre, up_world=(0.0, -1.0, 0.0))
+    world_from_cam = frames.look_at_world_from_cam_cv(eye, centre, up_world=(0.0, -1.0, 0.0))
     cam = bpy.data.objects.new("Figure Camera", bpy.data.cameras.new("Figure Camera"))
     scene.collection.objects.link(cam)
     cam.parent = gaussians.parent
-    cam.matrix_basis = Matrix(frames.world_from_cam_cv_to_gl(w2c).tolist())
+    cam.matrix_basis = Matrix(frames.world_from_cam_cv_to_gl(world_from_cam).tolist())
     return cam
 
 

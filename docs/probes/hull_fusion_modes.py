@@ -84,8 +84,7 @@ def main() -> None:
         order = view_order(obj.uid, len(files), 0)
         for n in args.views:
             ids = [int(i) for i in order[:n]]
-            c0w = frames.invert_rigid(obj.world_from_cam[ids[0]])
-            given = np.stack([c0w @ obj.world_from_cam[i] for i in ids])
+            given = frames.ref_from_cam(obj.world_from_cam[ids[0]], obj.world_from_cam[ids])
             fg0 = np.isfinite(obj.depth_z[ids[0]])
             gt_corr = frames.depth_z_to_points_world(
                 np.where(fg0, obj.depth_z[ids[0]], 0.0), obj.K_px[ids[0]], obj.world_from_cam[ids[0]]

@@ -53,8 +53,7 @@ for d in E.held_out_objects(Path("data/eval"), "all", 14):
     r = rec.reconstruct([d / files[i]["rgb"] for i in ids])
     masks = r.fg_prob > 0.5
     K = r.K_model_px
-    c0w = frames.invert_rigid(obj.world_from_cam[ids[0]])
-    T_gt = np.stack([c0w @ obj.world_from_cam[i] for i in ids])
+    T_gt = frames.ref_from_cam(obj.world_from_cam[ids[0]], obj.world_from_cam[ids])
     pts = r.output.points_own[0, 0].double().numpy()[masks[0]]
     centre = np.array([0, 0, np.median(pts[:, 2]) + 0.25])
     half = 0.8

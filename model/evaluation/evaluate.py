@@ -128,8 +128,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
             continue
         ids = [int(i) for i in order[:n]]
         t0 = time.perf_counter()
-        c0w = frames.invert_rigid(obj.world_from_cam[ids[0]])
-        given = np.stack([c0w @ obj.world_from_cam[i] for i in ids]) if cfg.oracle_poses else None
+        given = frames.ref_from_cam(obj.world_from_cam[ids[0]], obj.world_from_cam[ids]) if cfg.oracle_poses else None
         result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given)
         t_rec = time.perf_counter() - t0
         # --- alignment from the reference view's per-pixel correspondences, refined by ICP on the merged samples
@@ -180,8 +179,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
             depth_rows.append(M.depth_metrics(result.depth_z[k], obj.depth_z[vi], fg))
         rec_out["pixel_normals"] = M.normal_stats(np.concatenate(errs))
         rec_out["depth"] = {key: float(np.nanmean([d[key] for d in depth_rows])) for key in depth_rows[0]}
-        cam0_from_world = frames.invert_rigid(obj.world_from_cam[v0])
-        gt_c0c = np.stack([cam0_from_world @ obj.world_from_cam[vi] for vi in ids])
+        gt_c0c = frames.ref_from_cam(obj.world_from_cam[v0], obj.world_from_cam[ids])
         first = [ref] + [k for k in range(n) if k != ref]  # camera_errors skips its row 0 (the identity)
         rec_out["camera"] = M.camera_errors(result.cam0_from_cam[first], gt_c0c[first], scale=scale)
         # symmetry-blind pose score: view k's *true* surface (GT depth) placed with the predicted pose and the

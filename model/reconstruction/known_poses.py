@@ -69,8 +69,7 @@ def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str
 
 def relative_poses(world_from_cam: np.ndarray) -> np.ndarray:
     """``cam0_from_cam`` [V,4,4]: every camera in view 0's OpenCV frame (view 0 becomes the identity)."""
-    cam0_from_world = frames.invert_rigid(world_from_cam[0])
-    return np.einsum("ij,vjk->vik", cam0_from_world, world_from_cam)
+    return frames.ref_from_cam(world_from_cam[0], world_from_cam)
 
 
 def scale_translations(cam0_from_cam: np.ndarray, scale: float) -> np.ndarray:

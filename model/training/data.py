@@ -151,7 +151,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
     meta = json.loads((obj_dir / "meta.json").read_text()) if (obj_dir / "meta.json").is_file() else {}
     cams, files = dataset_format.read_cameras(obj_dir)
     size = cfg.image_size
-    rgbp, alphas, depths, normals, Ks, w2c, extras = [], [], [], [], [], [], []
+    rgbp, alphas, depths, normals, Ks, world_from_cams, extras = [], [], [], [], [], [], []
     n_extra = extra_channels(cfg.sensors)
     lidar_world = _lidar_points(obj_dir, meta) if "lidar" in cfg.sensors else None
     for cam, f in zip(cams, files):
@@ -177,7 +177,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
         normals.append(nrm.astype(np.float16))
         K = frames.scale_K(frames.crop_K(cam.K_px, left, top), size / side, size / side)
         Ks.append(K)
-        w2c.append(cam.world_from_cam)
+        world_from_cams.append(cam.world_from_cam)
         ex = np.zeros((size, size, n_extra), np.float32)
         c = 0
         if "polarization" in cfg.sensors:
@@ -207,7 +207,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
         depth_z=np.stack(depths),
         normal_world=np.stack(normals),
         K_px=np.stack(Ks),
-        world_from_cam=np.stack(w2c),
+        world_from_cam=np.stack(world_from_cams),
         extras=np.stack(extras),
         surface_world=surface,
     )
@@ -271,7 +271,7 @@ def make_item(
         depth = obj.depth_z[v]
         valid = np.isfinite(depth) & (depth > 0)
         pts_cam = frames.depth_z_to_points_cam_cv(np.where(valid, depth, 0.0), obj.K_px[v])
-        cam0_from_cam = cam0_from_world @ obj.world_from_cam[v]
+        cam0_from_cam = frames.ref_from_cam(obj.world_from_cam[order[0]], obj.world_from_cam[v])
         pts0 = pts_cam.reshape(-1, 3) @ cam0_from_cam[:3, :3].T + cam0_from_cam[:3, 3]
         nrm0 = obj.normal_world[v].astype(np.float64).reshape(-1, 3) @ cam0_from_world[:3, :3].T
         pts0[~valid.reshape(-1)] = 0.0
@@ -299,7 +299,7 @@ def make_item(
             -1,
         )
         p_cam = rays * obj.depth_z[vv, jj, ii][:, None]
-        c0 = cam0_from_world[None] @ obj.world_from_cam[vv]  # [Pc,4,4]
+        c0 = frames.ref_from_cam(obj.world_from_cam[order[0]], obj.world_from_cam[vv])  # [Pc,4,4]
         cp = np.einsum("nij,nj->ni", c0[:, :3, :3], p_cam) + c0[:, :3, 3]
         crgb = obj.rgb_premul[vv, jj, ii].astype(np.float32) / np.maximum(
             obj.alpha[vv, jj, ii, None].astype(np.float32), 1e-3

@@ -131,3 +131,16 @@ def test_mirror_left_right_matches_a_flipped_image():
     uv, uv_m = frames.project_points_cv(p, K), frames.project_points_cv(frames.mirror_left_right_cam_cv(p), K)
     np.testing.assert_allclose(uv_m[:, 0], 64 - uv[:, 0])
     np.testing.assert_allclose(uv_m[:, 1], uv[:, 1])
+
+
+def test_ref_from_cam_is_the_relative_pose(rng):
+    """ref_from_cam(world_from_ref, world_from_cam): the reference maps to the identity, a camera's own origin
+    lands where the reference sees it, and a stack gives each view's product."""
+    eyes = rng.normal(size=(4, 3)) + [0, 0, 2.5]
+    W = np.stack([frames.look_at_world_from_cam_cv(e, [0, 0, 0]) for e in eyes])
+    T = frames.ref_from_cam(W[0], W)
+    np.testing.assert_allclose(T[0], np.eye(4), atol=1e-12)
+    for i in range(4):
+        np.testing.assert_array_equal(T[i], frames.invert_rigid(W[0]) @ W[i])
+        np.testing.assert_allclose(T[i, :3, 3], frames.transform_points(frames.invert_rigid(W[0]), eyes[i]), atol=1e-12)
+    np.testing.assert_array_equal(frames.ref_from_cam(W[1], W[2]), frames.invert_rigid(W[1]) @ W[2])

@@ -53,7 +53,7 @@ def test_carving_keeps_the_surface_and_drops_a_floater():
     cam0_from_world = views[0][0].cam_from_world
     surf = frames.transform_points(cam0_from_world, mesh.sample(2000, seed=1))
     floater = frames.transform_points(cam0_from_world, np.array([[0.0, 0.0, 0.6], [0.45, -0.4, 0.0]]))
-    T = np.stack([cam0_from_world @ c.world_from_cam for c, _, _ in views])
+    T = frames.ref_from_cam(views[0][0].world_from_cam, np.stack([c.world_from_cam for c, _, _ in views]))
     fg = np.stack([m for _, _, m in views])
     K = np.stack([_K()] * len(views))
     keep = sil.silhouette_keep(np.concatenate([surf, floater]), T, K, fg, np.full(len(surf) + 2, -1), dilate_px=1)
