@@ -10,7 +10,7 @@ DEBS   := libegl1 libgl1 libgl1-mesa-dri libllvm19 libx11-6 libxrender1 libxfixe
           libxcb1 libxext6 libsm6 libxxf86vm1
 DEMO   ?= out/demo
 
-.PHONY: setup system-deps demo test lint addon templates bench checkpoint figures heldout clean-demo
+.PHONY: setup system-deps demo test lint addon templates bench checkpoint figures heldout compare clean-demo
 
 setup: $(STAMP)
 
@@ -29,7 +29,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[render,model,scale,dev]'
+	$(PY) -m pip install -q -e '.[render,model,scale,dev,baselines]'
 	@touch $(STAMP)
 
 demo: setup
@@ -73,6 +73,16 @@ heldout: setup
 	$(PY) docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json > docs/eval_test2/view_steps.txt
 	$(PY) docs/probes/eval_view_steps.py docs/eval_test2/eval.json docs/eval_test2_first/eval.json >> docs/eval_test2/view_steps.txt
 	$(PY) docs/probes/eval_view_steps.py --by-family docs/eval_test2/eval.json docs/eval_test2_first/eval.json > docs/eval_test2/by_family.txt
+
+# polysense compare (issue 19): every method on a freshly generated split (9 objects, seed 7, ~1 min) at 1/2/4/8
+# views -> docs/compare/ (compare.md, accuracy_vs_time.png, fscore_vs_views.png, ~8 min), then the stability
+# suite's quick form (13 conditions x 2 objects, generated from seed 11 into data/stability) ->
+# docs/compare/stability/ (stability.md, failure_rates.png). Both resume per object; 2 CPU cores.
+compare: setup
+	$(PY) -m polysense.cli generate --out data/compare --count 9 --views 8 --resolution 128 --seed 7 \
+	  --no-write-glb --sensors rgb depth normal mask
+	$(PY) -m polysense.cli compare --dataset data/compare --views 1 2 4 8 --out docs/compare
+	$(PY) -m polysense.cli compare --suite stability --quick --out docs/compare/stability
 
 # README / docs figures from the demo's output (run `make demo` first).
 figures: setup

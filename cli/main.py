@@ -1,4 +1,4 @@
-"""The ``polysense`` command: ``generate``, ``bench``, ``train``, ``reconstruct``, ``eval``.
+"""The ``polysense`` command: ``generate``, ``bench``, ``train``, ``reconstruct``, ``eval``, ``compare``.
 
 Each subcommand lives in its own module and is imported only when used, so ``polysense generate`` never
 loads torch and ``polysense reconstruct`` never loads Blender.
@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "train": ("polysense.model.training.train", "train the reconstruction model"),
     "reconstruct": ("polysense.cli.reconstruct", "images -> gaussians.ply, mesh, cameras"),
     "eval": ("polysense.model.evaluation.evaluate", "evaluate a checkpoint on a dataset"),
+    "compare": ("polysense.model.evaluation.compare", "polysense against baselines: strict scores, time, stability"),
 }
 
 

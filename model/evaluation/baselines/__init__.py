@@ -74,6 +74,16 @@ class Baselines:
         self.polysense = PolysenseRunner(cfg, reconstructor)
         self.hull_config, self.colmap_config, self.tsdf_config = hull_config, colmap_config, tsdf_config
 
+    def warm_up(self, methods) -> None:
+        """Load what the methods need before any is timed (the polysense model and one pass of it; pycolmap)."""
+        if any(m in self.polysense.METHODS for m in methods):
+            self.polysense.warm_up()
+        if "colmap" in methods:
+            try:
+                import pycolmap  # noqa: F401
+            except ImportError:  # reported by the method itself as "unavailable"
+                pass
+
     def _fn(self, name: str):
         if name == "ball":
             from polysense.model.evaluation.baselines import ball

@@ -1,5 +1,5 @@
-"""``ball``: the no-learning floor. A sphere of radius 0.4 on the reference camera's optical axis, at the mean
-camera distance, whatever the images show.
+"""``ball``: the no-learning floor. A sphere of radius 0.4 on the reference camera's ray through the image
+centre (the optical axis for a centred principal point), at the mean camera distance, whatever the images show.
 
 Output frame: the reference (first input) camera's OpenCV frame in object units, so the strict score maps
 it with the ground-truth camera of that view alone (no fit). A method that scores no better than this has
@@ -26,17 +26,25 @@ def sphere_points(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndar
 
 
 def ball_points(
-    distance: float, radius: float = RADIUS, n: int = 16384, seed: int = 0
+    centre_cam: np.ndarray, radius: float = RADIUS, n: int = 16384, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Points [n,3] and normals [n,3] of the ball centred at (0, 0, ``distance``) of an OpenCV camera frame."""
+    """Points [n,3] and normals [n,3] of the ball about ``centre_cam`` [3] (an OpenCV camera frame)."""
     unit, normals = sphere_points(n, np.random.default_rng(seed))
-    return unit * radius + np.array([0.0, 0.0, float(distance)]), normals
+    return unit * radius + np.asarray(centre_cam, np.float64), normals
+
+
+def image_centre_direction(K_px: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Unit direction [3] (OpenCV camera frame) of the ray through the image centre."""
+    d = np.linalg.solve(np.asarray(K_px, np.float64), [0.5 * width, 0.5 * height, 1.0])
+    return d / np.linalg.norm(d)
 
 
 def run(views: BaselineInput, n_points: int = 16384) -> BaselineOutput:
     """The ball in view 0's camera frame (``views.camera_distance`` or :data:`DEFAULT_DISTANCE` away)."""
     d = DEFAULT_DISTANCE if views.camera_distance is None else float(views.camera_distance)
-    pts, nrm = ball_points(d, RADIUS, n_points, views.seed)
+    h, w = views.rgb.shape[1:3]
+    centre = d * image_centre_direction(views.K_px[0], w, h)
+    pts, nrm = ball_points(centre, RADIUS, n_points, views.seed)
     return BaselineOutput(
         pts, "reference_camera", normals=nrm, reference_view=0, extra={"radius": RADIUS, "distance": d}
     )

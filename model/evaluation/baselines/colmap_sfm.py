@@ -35,6 +35,12 @@ BACKGROUND_RGB = (0.5, 0.5, 0.5)  # the fixed grey the model composites over (po
 class ColmapConfig:
     known_intrinsics: bool = True
     """Give COLMAP the true PINHOLE intrinsics (fixed); False: one SIMPLE_RADIAL camera it calibrates itself."""
+    min_pair_inliers: int = 15
+    """A pair counts as verified with this many inlier matches (COLMAP's ``min_num_inliers`` default)."""
+    upsample: int = 1
+    """Enlarge the images by this integer factor (bicubic) before SIFT, K scaled alike (1: as given)."""
+    peak_threshold: float | None = None
+    """SIFT peak threshold (None: COLMAP's default, 0.0067)."""
     min_model_size: int = 2
     init_min_num_inliers: int = 30
     abs_pose_min_num_inliers: int = 15
@@ -86,17 +92,22 @@ def run(views: BaselineInput, cfg: ColmapConfig = ColmapConfig()) -> BaselineOut
         (tmp / "images").mkdir()
         for i, name in enumerate(names):
             a = None if views.alpha is None else views.alpha[i]
-            Image.fromarray(composited_uint8(views.rgb[i], a)).save(tmp / "images" / name)
+            im = Image.fromarray(composited_uint8(views.rgb[i], a))
+            if cfg.upsample > 1:
+                im = im.resize((im.width * cfg.upsample, im.height * cfg.upsample), Image.BICUBIC)
+            im.save(tmp / "images" / name)
         db_path = tmp / "database.db"
         reader = pycolmap.ImageReaderOptions()
         if cfg.known_intrinsics:
-            K = np.asarray(views.K_px[0], np.float64)
-            if not np.allclose(views.K_px, K[None]):
+            K = np.asarray(views.K_px[0], np.float64) * [[cfg.upsample], [cfg.upsample], [1.0]]
+            if not np.allclose(views.K_px, views.K_px[:1]):
                 return BaselineOutput.failure("failed", "known_intrinsics needs one K for all views", frame="arbitrary")
             reader.camera_model = "PINHOLE"
             reader.camera_params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads, extraction.use_gpu = cfg.num_threads, False
+        if cfg.peak_threshold is not None:
+            extraction.sift.peak_threshold = cfg.peak_threshold
         pycolmap.extract_features(
             db_path,
             tmp / "images",
@@ -113,18 +124,23 @@ def run(views: BaselineInput, cfg: ColmapConfig = ColmapConfig()) -> BaselineOut
         try:
             ids = {im.name: im.image_id for im in db.read_all_images()}
             keypoints = [int(db.num_keypoints_for_image(ids[nm])) if nm in ids else 0 for nm in names]
+            _, inliers = db.read_two_view_geometry_num_inliers()
             stats = {
                 "keypoints": keypoints,
                 "matched_pairs": int(db.num_matched_image_pairs()),
-                "verified_pairs": int(db.num_verified_image_pairs()),
+                "pairs_with_inliers": int(sum(int(k) >= cfg.min_pair_inliers for k in inliers)),
+                "max_pair_inliers": int(max(inliers, default=0)),
             }
         finally:
             db.close()
         if sum(keypoints) == 0:
             return BaselineOutput.failure("failed", "no SIFT features in any view", frame="arbitrary", extra=stats)
-        if stats["verified_pairs"] == 0:
+        if stats["pairs_with_inliers"] == 0:
             return BaselineOutput.failure(
-                "failed", "no geometrically verified image pair", frame="arbitrary", extra=stats
+                "failed",
+                f"no image pair with {cfg.min_pair_inliers}+ verified inliers (most: {stats['max_pair_inliers']})",
+                frame="arbitrary",
+                extra=stats,
             )
         opts = pycolmap.IncrementalPipelineOptions()
         opts.min_model_size, opts.num_threads, opts.random_seed = cfg.min_model_size, cfg.num_threads, cfg.random_seed
@@ -137,7 +153,10 @@ def run(views: BaselineInput, cfg: ColmapConfig = ColmapConfig()) -> BaselineOut
         models = pycolmap.incremental_mapping(db_path, tmp / "images", tmp / "sparse", opts)
         if not models:
             return BaselineOutput.failure(
-                "failed", f"no model ({stats['verified_pairs']} verified pairs)", frame="arbitrary", extra=stats
+                "failed",
+                f"no model ({stats['pairs_with_inliers']} pairs with {cfg.min_pair_inliers}+ inliers)",
+                frame="arbitrary",
+                extra=stats,
             )
         best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
         T = np.repeat(np.eye(4)[None], n, 0)

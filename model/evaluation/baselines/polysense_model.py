@@ -1,5 +1,5 @@
 """polysense itself in the comparison: thin wrappers over
-:class:`polysense.model.reconstruction.reconstruct.Reconstructor`, and the pose-free visual hull built on its
+:class:`polysense.model.reconstruction.reconstructor.Reconstructor`, and the pose-free visual hull built on its
 predictions.
 
 * ``polysense``: the merged Gaussians, pose-free (views registered by the model, consensus reference view);
@@ -48,9 +48,18 @@ class PolysenseConfig:
     """Points drawn inside the Gaussians."""
     reference: str = "consensus"
     """Reconstructor option: the output frame's view ("consensus", the default, or "first")."""
-    max_silhouette_cost: float = 0.35
-    """Registration option (as ``polysense eval``): views above this silhouette disagreement are left out."""
     hull: HullConfig = HullConfig()
+
+
+def _make_reconstructor(cfg: PolysenseConfig):
+    """The Reconstructor with ``polysense eval``'s defaults (every other setting the shipped one)."""
+    from pathlib import Path
+
+    from polysense.model.reconstruction.config import ReconstructConfig
+    from polysense.model.reconstruction.reconstructor import Reconstructor
+
+    ckpt = None if cfg.checkpoint is None else Path(cfg.checkpoint)
+    return Reconstructor(ReconstructConfig(checkpoint=ckpt, device=cfg.device, reference=cfg.reference))
 
 
 @dataclasses.dataclass
@@ -74,16 +83,12 @@ class PolysenseRunner:
     @property
     def reconstructor(self):
         if self._rec is None:
-            from polysense.model.reconstruction.reconstruct import Reconstructor
-            from polysense.model.reconstruction.view_alignment import AlignConfig
-
-            self._rec = Reconstructor(
-                self.cfg.checkpoint,
-                device=self.cfg.device,
-                reference=self.cfg.reference,
-                align_config=AlignConfig(max_silhouette_cost=self.cfg.max_silhouette_cost),
-            )
+            self._rec = _make_reconstructor(self.cfg)
         return self._rec
+
+    def warm_up(self) -> None:
+        """Load the model and run it once on a grey image, so no method's first timed call pays for either."""
+        self.reconstructor.reconstruct([np.full((64, 64, 3), 0.5, np.float32)])
 
     def run(self, name: str, views: BaselineInput) -> BaselineOutput:
         if name == "polysense":
@@ -108,9 +113,10 @@ class PolysenseRunner:
     def _pose_free(self, views: BaselineInput) -> _Run:
         key = (views.uid, views.views, zlib.crc32(np.ascontiguousarray(views.rgb, np.float32).tobytes()))
         if self._last is None or self._last.key != key:
+            rec, images = self.reconstructor, self._images(views)  # loading the model is not the method's time
             t0 = time.perf_counter()
             try:
-                result, error = self.reconstructor.reconstruct(self._images(views)), None
+                result, error = rec.reconstruct(images), None
             except Exception as exc:  # recorded once, reported by each method of this run
                 result, error = None, exc
             self._last = _Run(key, result, time.perf_counter() - t0, error)
@@ -127,7 +133,7 @@ class PolysenseRunner:
         if len(gaussians) == 0:
             return BaselineOutput.failure("empty", "no Gaussians", frame="reference_camera")
         pts, nrm = sample_gaussian_points(gaussians, self.cfg.points, self._rng(views, salt))
-        return self._wrap(result, pts, nrm, views, seconds, note)
+        return self._wrap(result, pts, nrm, views, seconds, note, gaussians=len(gaussians))
 
     @staticmethod
     def _wrap(result, pts, nrm, views: BaselineInput, seconds: float, note: str, **extra) -> BaselineOutput:
@@ -208,7 +214,8 @@ class PolysenseRunner:
 
         c0w = frames.invert_rigid(np.asarray(views.world_from_cam[0], np.float64))
         given = np.stack([c0w @ T for T in np.asarray(views.world_from_cam, np.float64)])
+        rec, images = self.reconstructor, self._images(views)
         t0 = time.perf_counter()
-        result = self.reconstructor.reconstruct(self._images(views), cam0_from_cam=given)
+        result = rec.reconstruct(images, cam0_from_cam=given)
         wall = time.perf_counter() - t0
         return self._output(result, result.gaussians, views, wall, "reconstruct wall time (poses given)", 3)
