@@ -324,8 +324,15 @@ def command_line() -> str:
 def environment() -> dict:
     import os
     import platform
+    import subprocess
 
     env = {"python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine()}
+    try:  # the code the numbers came from
+        repo = Path(__file__).resolve().parents[2]
+        rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        env["git_commit"] = rev.stdout.strip() or None
+    except OSError:
+        env["git_commit"] = None
     for name in ("numpy", "torch", "pycolmap", "scipy"):
         try:
             mod = __import__(name)

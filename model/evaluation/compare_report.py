@@ -93,7 +93,7 @@ def compare_markdown(summary: dict, records: list[dict], methods, views) -> str:
         f"Dataset `{cfg['dataset']}`, {summary['objects']} objects, views {list(views)} (the first n of polysense "
         f"eval's fixed permutation, seed {cfg['seed']}); {cfg['points']} GT mesh samples; one process, torch on "
         f"{cfg['threads']} thread(s); {env.get('cpus')} CPUs; numpy {env.get('numpy')}, torch {env.get('torch')}, "
-        f"pycolmap {env.get('pycolmap')}. Total {summary['seconds_total']:.0f} s.",
+        f"pycolmap {env.get('pycolmap')}; code at commit {env.get('git_commit')}. Total {summary['seconds_total']:.0f} s.",
         "",
         "**Strict** score: the prediction in its own frame, only the similarity its reference view fixes "
         "(Umeyama on the reference view's GT-foreground pixels for per-pixel methods; the GT camera of the "
