@@ -339,6 +339,56 @@ def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *imag
     print("E2E_JSON", json.dumps(stats))
 
 
+def _worker_pids() -> list[int]:
+    """Live model-worker processes started by this (Blender) process."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        try:
+            cmdline = (entry / "cmdline").read_bytes() if entry.name.isdigit() else b""
+            status = (entry / "status").read_text() if b"polysense.model.reconstruction.worker" in cmdline else ""
+        except OSError:
+            continue
+        fields = dict(ln.split(":", 1) for ln in status.splitlines() if ":" in ln)
+        if fields and int(fields["PPid"]) == os.getpid() and not fields["State"].strip().startswith("Z"):
+            pids.append(int(entry.name))
+    return pids
+
+
+def check_worker_lifecycle(zip_path, out_root, checkpoint, external_python, *images):
+    """Two clicks through the external Python share one model worker; disabling the add-on stops it;
+    re-enabled, none runs until the next click, and the one that click starts is left for quit (atexit)."""
+    import addon_utils
+
+    install(zip_path)
+    s = bpy.context.scene.polysense
+    for p in images:
+        s.images.add().filepath = p
+    s.checkpoint, s.out_mesh = checkpoint, False
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    prefs.force_external, prefs.python_path, prefs.keep_model_loaded = True, external_python, True
+    counts = {"before": len(_worker_pids())}
+    pids = []
+    for click in range(2):
+        s.output_dir = os.path.join(out_root, f"click_{click}")
+        assert bpy.ops.polysense.reconstruct() == {"FINISHED"}
+        pids.append(_worker_pids())
+    counts["during"] = len(pids[-1])
+    assert pids[0] == pids[1] and len(pids[0]) == 1, pids  # the second click reused the first click's worker
+    addon_utils.disable(MODULE)
+    counts["after_disable"] = len(_worker_pids())
+    addon_utils.enable(MODULE, default_set=True)
+    counts["after_enable"] = len(_worker_pids())
+    s = bpy.context.scene.polysense
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    prefs.force_external, prefs.python_path = True, external_python
+    s.output_dir = os.path.join(out_root, "click_2")
+    assert bpy.ops.polysense.reconstruct() == {"FINISHED"}
+    left = _worker_pids()
+    counts["left_for_quit"] = len(left)
+    print("WORKER_JSON", json.dumps({"counts": counts, "pid_at_quit": left}))
+    assert counts == {"before": 0, "during": 1, "after_disable": 0, "after_enable": 0, "left_for_quit": 1}, counts
+
+
 if __name__ == "__main__":
     check, zip_arg, *rest = sys.argv[1:]
     globals()[f"check_{check}"](zip_arg, *rest)

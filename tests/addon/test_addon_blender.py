@@ -192,6 +192,20 @@ def test_reconstruct_operator_end_to_end(tmp_path, ext_zip):
     assert all(s["cameras"] == len(images) for s in stats)
 
 
+@pytest.mark.slow
+def test_model_worker_lives_between_clicks_and_not_after(tmp_path, ext_zip):
+    """Counted from inside Blender: one worker for two clicks, none after disable, none after quit."""
+    require("torch")
+    images = _render_input_views(tmp_path)
+    out = run_check(tmp_path, "worker_lifecycle", ext_zip, tmp_path / "recon", _checkpoint(tmp_path), sys.executable,
+                    *images, timeout=900)  # fmt: skip
+    info = json.loads(out.split("WORKER_JSON ", 1)[1].splitlines()[0])
+    (pid,) = info["pid_at_quit"]
+    assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2], (
+        f"worker {pid} still running after Blender quit"
+    )
+
+
 def _checkpoint(tmp_path: Path) -> Path:
     """The trained default checkpoint when present, else a seeded untrained one (exercises the plumbing)."""
     import torch
