@@ -338,7 +338,9 @@ def stability_markdown(summary: dict, methods) -> str:
              f"{summary['objects_per_condition']} objects per condition, generated with seed {summary['suite_seed']} "
              f"(`model/evaluation/stability.py`); total {summary['seconds_total']:.0f} s "
              f"({summary['generation_seconds']:.0f} s generation). A run fails when it crashes, returns no result "
-             "or an empty / non-finite one, or scores strict F@0.05 < 0.3.", "",
+             "or an empty / non-finite one, or scores strict F@0.05 < 0.3. Code at commit "
+             f"{summary['environment'].get('git_commit')}; {summary['environment'].get('cpus')} CPUs, torch on "
+             f"{summary['config']['threads']} thread(s).", "",
              "## Failures (n failed / n)", "", head, rule]  # fmt: skip
     for m in methods:
         rows = [t.get(f"{m}|{c}") for c in conds]
