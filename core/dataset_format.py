@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from polysense.core import frames
+from polysense.core import atomic_write, frames
 from polysense.core.cameras import Camera
 
 FORMAT_VERSION = 1
@@ -44,13 +44,8 @@ CONVENTION = {
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=_json_default)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """``obj`` as indented JSON (numpy arrays and scalars, paths allowed), written atomically and fsynced."""
+    atomic_write.write_json_atomic(path, obj, indent=1, default=_json_default, fsync=True)
 
 
 def _json_default(o):

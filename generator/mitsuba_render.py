@@ -40,6 +40,7 @@ from typing import Literal
 import numpy as np
 
 from polysense.core import frames
+from polysense.core.atomic_write import atomic_path
 from polysense.core.cameras import Camera
 from polysense.core.exr_io import write_exr
 from polysense.generator import polarization as pol
@@ -498,9 +499,8 @@ def render_mask(
 def _write_png_mask(path: Path, mask: np.ndarray) -> None:
     from PIL import Image
 
-    tmp = path.with_name(path.name + ".partial")
-    Image.fromarray((mask * 255).astype(np.uint8)).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        Image.fromarray((mask * 255).astype(np.uint8)).save(tmp, format="PNG")
 
 
 def build_scene(

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from polysense.core.atomic_write import atomic_path, write_json_atomic
 from polysense.model.network import ModelConfig, ReconNet
 
 #: The shipped checkpoint (trained with ``polysense train --preset cpu``).
@@ -30,15 +31,12 @@ def _atomic_save_safetensors(
 ) -> None:
     from safetensors.torch import save_file
 
-    tmp = path.with_name(path.name + ".partial")
-    save_file({k: t.detach().contiguous().cpu() for k, t in tensors.items()}, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file({k: t.detach().contiguous().cpu() for k, t in tensors.items()}, str(tmp), metadata=metadata)
 
 
 def _atomic_write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    write_json_atomic(path, obj, indent=1)
 
 
 def read_safetensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:

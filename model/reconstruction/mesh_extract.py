@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from polysense.core import frames
+from polysense.core.atomic_write import write_bytes_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -336,8 +337,6 @@ def write_mesh(mesh, out_dir: str | os.PathLike) -> dict[str, Path]:
     glb_mesh = mesh.copy()
     glb_mesh.apply_transform(gltf_from_cam)
     for key, m in (("ply", mesh), ("glb", glb_mesh)):
-        tmp = paths[key].with_name(paths[key].name + ".partial")
         data = m.export(file_type=key)
-        tmp.write_bytes(data if isinstance(data, bytes) else data.encode())
-        os.replace(tmp, paths[key])
+        write_bytes_atomic(paths[key], data if isinstance(data, bytes) else data.encode())
     return paths
