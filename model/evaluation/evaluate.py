@@ -20,6 +20,9 @@ the RGB files, and scored with the protocol of :mod:`polysense.model.evaluation.
   pruned at opacity 0.02 as the unmerged PLY is) and the TSDF mesh of the predicted depth completed by virtual
   views of the merged Gaussians (:func:`polysense.model.reconstruction.reconstruct.result_mesh`, as ``reconstruct`` writes it:
   with registered poses only the reference view's depth, see ``Result.mesh_views``);
+* the strict score of the same three outputs (``<output>_strict``): the same correspondences' Umeyama similarity
+  alone, no ICP (:mod:`polysense.model.evaluation.strict_score`'s rule), so a wrong pose or shape is not aligned
+  away; ``polysense compare`` reports it for every method;
 * normal error: merged Gaussians' normals vs nearest GT normals (unoriented) and per-pixel predicted
   normals vs GT normal maps (oriented, GT foreground pixels);
 * depth AbsRel / delta<1.25 per view after median scaling; camera rotation / translation errors;
@@ -144,6 +147,8 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
             if fg0.sum() >= 3
             else M.align_without_correspondences(merged_pts, gt_pts)
         )
+        ok = np.isfinite(pred_corr).all(1)
+        strict_sim = M.umeyama(pred_corr[ok], gt_corr[ok]) if ok.sum() >= 3 else None  # no ICP: the strict score
         scale = M.similarity_scale(sim)
         rot = sim[:3, :3] / scale
         rec_out: dict = {"uid": obj.uid, "family": meta.get("family", obj.family), "categories": list(meta.get("categories", obj.categories)),
@@ -162,9 +167,14 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
                   "mesh": M.sample_mesh_points(pred_mesh, cfg.points, rng)[0] if has_mesh else None}  # fmt: skip
         for name, pts in clouds.items():
             if pts is None:
-                rec_out[name] = None
+                rec_out[name] = rec_out[f"{name}_strict"] = None
                 continue
             rec_out[name] = M.chamfer_fscore(M.apply_similarity(sim, pts), gt_pts, object_size)
+            rec_out[f"{name}_strict"] = (
+                None
+                if strict_sim is None
+                else M.chamfer_fscore(M.apply_similarity(strict_sim, pts), gt_pts, object_size)
+            )
         rec_out["merged"].update(
             M.normal_stats(
                 M.cloud_normal_errors_deg(M.apply_similarity(sim, merged_pts), merged_nrm @ rot.T, gt_pts, gt_nrm)
@@ -227,6 +237,10 @@ def aggregate(records: list[dict], key_fn=lambda r: [r["views"]]) -> dict:
         for name in OUTPUTS:
             for m in ("chamfer", "fscore@0.01", "fscore@0.02", "fscore@0.05"):
                 row[f"{name}_{m}"] = _mean([r[name][m] if r[name] else None for r in rs])
+            for m in ("fscore@0.02", "fscore@0.05"):
+                row[f"{name}_strict_{m}"] = _mean(
+                    [r[f"{name}_strict"][m] if r.get(f"{name}_strict") else None for r in rs]
+                )
         row["normal_mean_deg"] = _mean([r["merged"]["normal_mean_deg"] for r in rs])
         row["pixel_normal_mean_deg"] = _mean([r["pixel_normals"]["normal_mean_deg"] for r in rs])
         row["pixel_normal_pct_11.25"] = _mean([r["pixel_normals"]["normal_pct_11.25"] for r in rs])
@@ -248,10 +262,11 @@ def _fmt(v, digits=3) -> str:
 
 def markdown_report(summary: dict) -> str:
     cols = [("runs", 0), ("count_pixel", 0), ("count_merged", 0), ("merged_chamfer", 4), ("merged_fscore@0.01", 3), ("merged_fscore@0.02", 3),
-            ("merged_fscore@0.05", 3), ("pixel_fscore@0.05", 3), ("mesh_chamfer", 4), ("mesh_fscore@0.05", 3), ("normal_mean_deg", 1),
+            ("merged_fscore@0.05", 3), ("merged_strict_fscore@0.02", 3), ("merged_strict_fscore@0.05", 3), ("pixel_fscore@0.05", 3),
+            ("mesh_chamfer", 4), ("mesh_fscore@0.05", 3), ("mesh_strict_fscore@0.05", 3), ("normal_mean_deg", 1),
             ("pixel_normal_mean_deg", 1), ("abs_rel", 3), ("delta_1.25", 3), ("rot_err_deg", 1), ("trans_err", 3), ("reg_err", 3), ("views_left_out", 2), ("time_s", 3)]  # fmt: skip
     lines = ["# polysense eval", "", f"Dataset `{summary['config']['dataset']}`, checkpoint `{summary['config']['reconstruct']['checkpoint']}`, split `{summary['config']['split']}`, "
-             f"{summary['objects']} objects. Protocol: `polysense/model/evaluation/metrics.py` and `model/evaluation/evaluate.py` docstrings.", ""]  # fmt: skip
+             f"{summary['objects']} objects. Protocol: `polysense/model/evaluation/metrics.py` and `model/evaluation/evaluate.py` docstrings; `*_strict_*`: the reference-pixel similarity alone, no ICP.", ""]  # fmt: skip
     for title, key in (
         ("Per number of input views", "by_views"),
         ("Per material category", "by_category"),
