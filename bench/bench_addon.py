@@ -1,10 +1,16 @@
 """Benchmark the add-on's 3DGS import/export against Blender's native ``wm.ply_import`` (same run).
 
-``python bench/bench_addon.py [--sizes 100000 1000000] [--reconstruct-views 1 4 8] [--out docs/bench_addon.md]``
+``python bench/bench_addon.py [--sizes 100000 1000000] [--reconstruct-views 1 4 8] [--click-images IMG ...]
+[--out docs/bench_addon.md]``
 
 Each measurement runs in a fresh bpy process (so peak RSS is its own); peak memory is the process's peak
 RSS minus its RSS right after ``import bpy``. Reconstruct timing: ``bpy.ops.polysense.reconstruct`` (the
 synchronous path) from the call to the objects being in the scene, in Blender's Python, CPU.
+
+Clicks (issue 23): the built extension zip installed into a fresh bpy process, the external Python set to
+this interpreter and forced, two clicks on the same images with a fresh process per click (Keep Model Loaded
+off: what every click cost before the model worker) and then two with the model worker, all in one run;
+beside each click its ``report.json`` total (the reconstruction's own time) and the import into the scene.
 """
 
 from __future__ import annotations
@@ -136,6 +142,118 @@ def _bench_reconstruct(views: list[int], work: Path) -> tuple[list[str], str]:
     return rows, note
 
 
+_CLICK_WORKER = r"""
+import importlib, json, os, sys, time
+import bpy
+zip_path, python, checkpoint, out_root, *images = sys.argv[1:]
+assert bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True) == {"FINISHED"}
+MODULE = "bl_ext.user_default.polysense"
+panel = importlib.import_module(MODULE + ".reconstruct_panel")
+model_worker = importlib.import_module(MODULE + ".model_worker")
+import_s = []
+_import_results = panel._import_results
+def timed_import(*args, **kwargs):  # measures the import into the scene inside the click; behaviour unchanged
+    t0 = time.perf_counter()
+    out = _import_results(*args, **kwargs)
+    import_s.append(time.perf_counter() - t0)
+    return out
+panel._import_results = timed_import
+s = bpy.context.scene.polysense
+for p in images:
+    s.images.add().filepath = p
+s.checkpoint = checkpoint
+prefs = bpy.context.preferences.addons[MODULE].preferences
+prefs.force_external, prefs.python_path = True, python
+rows = []
+for mode in ("one_shot", "worker"):
+    prefs.keep_model_loaded = mode == "worker"
+    for click in (1, 2):
+        s.output_dir = os.path.join(out_root, f"{mode}_{click}")
+        t0 = time.perf_counter()
+        result = bpy.ops.polysense.reconstruct()
+        seconds = time.perf_counter() - t0
+        assert result == {"FINISHED"}, result
+        with open(os.path.join(s.output_dir, "report.json")) as f:
+            total = json.load(f)["timings_s"]["total"]
+        rows.append({"mode": mode, "click": click, "seconds": seconds, "report_total_s": total, "import_s": import_s[-1]})
+ready = dict(model_worker._shared.ready_info) if model_worker._shared is not None else {}
+print("BENCH_JSON " + json.dumps({"rows": rows, "ready": ready}))
+"""
+
+
+def _click_images(given: list[str] | None, work: Path) -> tuple[list[str], str]:
+    """The clicks' inputs: ``given``, else four views of the first data/eval object, else four noise images."""
+    if given:
+        return list(given), f"{len(given)} given images"
+    root = Path(__file__).resolve().parents[1] / "data" / "eval"
+    objects = sorted(p for p in root.glob("*/rgb") if len(list(p.glob("*.png"))) >= 4) if root.is_dir() else []
+    if objects:
+        views = sorted(objects[0].glob("*.png"))[:4]
+        return [str(p) for p in views], f"4 views of data/eval/{objects[0].parent.name}"
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(4):
+        p = work / f"click_{i}.png"
+        Image.fromarray((rng.uniform(size=(128, 128, 3)) * 255).astype(np.uint8)).save(p)
+        paths.append(str(p))
+    return paths, "4 noise images (128 px; no data/eval present)"
+
+
+def _bench_clicks(given_images: list[str] | None, work: Path) -> list[str]:
+    """Markdown lines of the clicks section."""
+    try:
+        from polysense.model import checkpoint as ckpt
+    except ImportError as exc:
+        return [f"Click timing skipped: the model does not import ({exc})."]
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "addon"))
+    try:
+        import build_extension
+    finally:
+        sys.path.pop(0)
+    zip_path = build_extension.build(work / "dist", copy_wheel_to_source=False)
+    images, what = _click_images(given_images, work)
+    script = work / "click_worker.py"
+    script.write_text(_CLICK_WORKER)
+    env = {**os.environ, "BLENDER_USER_RESOURCES": tempfile.mkdtemp(prefix="bench_blender_")}
+    cmd = [
+        sys.executable,
+        str(script),
+        str(zip_path),
+        sys.executable,
+        str(ckpt.DEFAULT_CHECKPOINT),
+        str(work / "clicks"),
+        *images,
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("BENCH_JSON ")]
+    if proc.returncode != 0 or not lines:
+        return [f"Click timing failed: {(proc.stderr.strip().splitlines() or ['?'])[-1][:200]}"]
+    r = json.loads(lines[-1][len("BENCH_JSON ") :])
+    label = {"one_shot": "fresh process per click", "worker": "model worker"}
+    out = [
+        f"Inputs: {what}; shipped checkpoint; external Python forced (as in a Blender without torch). "
+        "Click = `bpy.ops.polysense.reconstruct()` to the objects in the scene; total = that click's "
+        "`report.json` `timings_s.total`; import = the import into the scene inside the click.",
+        "",
+        "| external Python | click | click s | report total s | import s | click / (total + import) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in r["rows"]:
+        ratio = row["seconds"] / (row["report_total_s"] + row["import_s"])
+        out.append(f"| {label[row['mode']]} | {row['click']} | {row['seconds']:.2f} | {row['report_total_s']:.2f} | "
+                   f"{row['import_s']:.2f} | {ratio:.2f} |")  # fmt: skip
+    ready = r.get("ready") or {}
+    if ready:
+        out += ["", f"The worker's start (in its first click): imports {ready['import_s']:.2f} s, checkpoint "
+                    f"{ready['load_s']:.2f} s."]  # fmt: skip
+    second = next(x for x in r["rows"] if x["mode"] == "worker" and x["click"] == 2)
+    ratio = second["seconds"] / (second["report_total_s"] + second["import_s"])
+    out += ["", f"Aim (issue 23): second click <= 1.5 x (total + import); measured {ratio:.2f} x."]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == _WORKER:
@@ -144,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="3DGS import/export benchmark vs native wm.ply_import")
     ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--reconstruct-views", type=int, nargs="*", default=[1, 4, 8])
+    ap.add_argument("--click-images", nargs="*", default=None, help="inputs of the click timing (default: data/eval)")
+    ap.add_argument("--no-clicks", action="store_true", help="skip the first / second click timing")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "bench_addon.md"))
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -184,6 +304,11 @@ def main(argv: list[str] | None = None) -> int:
             if rows:
                 lines += ["| images | seconds | objects imported |", "|---:|---:|---:|", *rows]
             print("\n".join(lines[-len(rows) - 2 :]), flush=True)
+        if not args.no_clicks:
+            click_lines = _bench_clicks(args.click_images, work)
+            lines += ["", "## First and second click: fresh process vs model worker (CPU, external Python)", ""]
+            lines += click_lines
+            print("\n".join(click_lines), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
