@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from polysense.core.errors import InputError
+
 #: Degree-0 real spherical harmonic constant.
 SH_C0 = 0.28209479177387814
 #: Number of ``f_rest_*`` properties for SH degrees 0..3 (3 channels x ((d+1)^2 - 1) coefficients).
@@ -76,8 +78,8 @@ class PlyHeader:
     """Byte offset of the first data byte (just after ``end_header`` and its newline)."""
 
 
-def _fail(path: str | os.PathLike, problem: str) -> ValueError:
-    return ValueError(f"{os.fspath(path)}: {problem}")
+def _fail(path: str | os.PathLike, problem: str) -> InputError:
+    return InputError(f"{os.fspath(path)}: {problem}")
 
 
 def parse_ply_header(head: bytes, path: str | os.PathLike = "<bytes>") -> PlyHeader:
@@ -215,13 +217,15 @@ class GaussianPlyData:
     def opacities(self) -> np.ndarray:
         """[N] sigmoid(opacity logit) in (0, 1)."""
         x = self.opacity_logit.astype(np.float32, copy=False)
-        out = np.exp(-x)
+        with np.errstate(over="ignore"):  # exp(-x) = inf for logits below -88: opacity 0, as it should be
+            out = np.exp(-x)
         out += 1.0
         return np.reciprocal(out, out=out)
 
     def scales(self) -> np.ndarray:
-        """[N, 3] standard deviations exp(log scale)."""
-        return np.exp(self.log_scales.astype(np.float32, copy=False))
+        """[N, 3] standard deviations exp(log scale) (inf above float32's range, log scale > 88.7)."""
+        with np.errstate(over="ignore"):
+            return np.exp(self.log_scales.astype(np.float32, copy=False))
 
     def quats_wxyz(self) -> np.ndarray:
         """[N, 4] unit quaternions (w, x, y, z); a zero quaternion becomes the identity."""
@@ -284,8 +288,10 @@ def _vertex_element(header: PlyHeader, path: str | os.PathLike) -> tuple[PlyElem
 def read_gaussian_ply(path: str | os.PathLike) -> GaussianPlyData:
     """Read a binary 3DGS PLY (any SH degree 0-3, either endianness) into raw fields.
 
-    Raises ValueError naming the file for: not a PLY, ASCII format, missing 3DGS fields, an ``f_rest``
-    count that is no SH degree, list properties in ``vertex``, or fewer data bytes than the header declares.
+    Raises :class:`~polysense.core.errors.InputError` naming the file for: not a PLY, ASCII format, missing
+    3DGS fields, an ``f_rest`` count that is no SH degree, list properties in ``vertex``, fewer data bytes than
+    the header declares (checked before anything is allocated), or NaN / inf in a 3DGS property (an opacity
+    logit of +-inf is allowed: opacity exactly 1 or 0). Extra properties are kept as stored.
     """
     header = read_ply_header(path)
     if header.format == "ascii":
@@ -334,6 +340,13 @@ def read_gaussian_ply(path: str | os.PathLike) -> GaussianPlyData:
                 for c, out in dest:
                     out[lo : lo + step] = chunk[c]
             del rows, chunk  # release the buffer before the map closes
+    for key, block in blocks.items():  # NaN is never a Gaussian; an opacity logit of +-inf is the exact limit 1 / 0
+        if key in groups and block.dtype.kind == "f":
+            ok = ~np.isnan(block) if key == "opacity" else np.isfinite(block)
+            if not ok.all():
+                bad = [c for c, row in zip(groups[key], ok) if not row.all()]
+                kind = "NaN" if key == "opacity" else "NaN or infinite"
+                raise _fail(path, f"{int((~ok).sum())} {kind} values in properties {bad[:6]}: not a usable 3DGS PLY")
     layout = tuple((nm, np.dtype(code).newbyteorder("<").str) for nm, code in vertex.properties)
     f_rest = blocks["f_rest"].reshape(3, k, n).transpose(2, 0, 1) if k else np.zeros((n, 3, 0), np.float32)
     return GaussianPlyData(

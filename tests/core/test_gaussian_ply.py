@@ -61,7 +61,7 @@ def test_read_matches_plyfile_all_degrees(tmp_path, rng, degree):
 def test_write_back_is_bit_exact(tmp_path, rng, degree):
     src, dst = tmp_path / "src.ply", tmp_path / "dst.ply"
     ref = _plyfile_gaussians(src, rng, 100, degree)
-    ref["opacity"][:3] = [np.nan, np.inf, -0.0]  # odd values must survive too
+    ref["opacity"][:3] = [-np.inf, np.inf, -0.0]  # odd values must survive too (NaN is refused: test_regressions)
     plyfile.PlyData([plyfile.PlyElement.describe(ref, "vertex")]).write(str(src))
     gp.write_gaussian_ply_data(dst, gp.read_gaussian_ply(src))
     back = plyfile.PlyData.read(str(dst))["vertex"].data
