@@ -5,6 +5,9 @@ is returned **sRGB-encoded** in [0, 1]. 8/16-bit PNG and JPEG are already sRGB-e
 precision through pypng: Pillow reduces 16-bit RGB to 8 bits);
 EXR files hold linear radiance and are encoded with the sRGB transfer function (after clipping to [0, 1]).
 Alpha, when the file has it, is returned separately (straight, not premultiplied) in [0, 1].
+
+A bad file raises :class:`~polysense.core.errors.InputError` naming it; an image declaring more than
+:data:`MAX_IMAGE_PIXELS` pixels is refused from its header, before any pixel memory is allocated.
 """
 
 from __future__ import annotations
@@ -14,7 +17,23 @@ from pathlib import Path
 
 import numpy as np
 
+from polysense.core.errors import InputError
+
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".exr", ".bmp", ".tif", ".tiff", ".webp")
+#: Largest image accepted (Pillow's decompression-bomb threshold, ~89 MP: a 12k x 7k photo): a float32 RGB copy
+#: of it is ~1 GiB. Checked against the declared size in the file's header before decoding.
+MAX_IMAGE_PIXELS = 89_478_485
+
+
+def check_declared_size(path: str | os.PathLike, width: int, height: int) -> None:
+    """Raise InputError when a header declares an empty image or one above MAX_IMAGE_PIXELS."""
+    if width < 1 or height < 1:
+        raise InputError(f"{os.fspath(path)}: the header declares an empty {width}x{height} image")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise InputError(
+            f"{os.fspath(path)}: the header declares {width}x{height} pixels, more than the {MAX_IMAGE_PIXELS:,} "
+            "accepted (a decompression bomb or a corrupt header)"
+        )
 
 
 def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
@@ -41,7 +60,7 @@ def _load_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     elif len(chans) == 1:
         rgb = np.repeat(next(iter(chans.values()))[..., None], 3, axis=-1)
     else:
-        raise ValueError(f"{path}: EXR has no R,G,B or Y channels (channels: {sorted(names)})")
+        raise InputError(f"{path}: EXR has no R,G,B or Y channels (channels: {sorted(names)})")
     rgb = np.nan_to_num(rgb, nan=0.0, posinf=1.0, neginf=0.0)
     alpha = chans.get("A")
     if alpha is not None:
@@ -50,11 +69,12 @@ def _load_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def _png_bit_depth(path: Path) -> int | None:
-    """Bit depth from a PNG's IHDR chunk (None if the file is not a PNG)."""
+    """Bit depth from a PNG's IHDR chunk (None if the file is not a PNG); checks the declared size."""
     with open(path, "rb") as fh:
         head = fh.read(26)
     if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         return None
+    check_declared_size(path, int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"))
     return head[24]
 
 
@@ -66,7 +86,7 @@ def _load_png16(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         width, height, rows, info = png.Reader(filename=str(path)).asDirect()
         arr = np.vstack([np.asarray(r, dtype=np.uint16) for r in rows]).astype(np.float32)
     except (png.Error, OSError, ValueError, EOFError) as exc:  # a truncated/corrupt file
-        raise ValueError(f"{path}: not a readable image ({exc})") from exc
+        raise InputError(f"{path}: not a readable image ({exc})") from exc
     planes = int(info["planes"])
     arr = arr.reshape(height, width, planes) / float((1 << int(info["bitdepth"])) - 1)
     grey = planes in (1, 2)
@@ -80,6 +100,7 @@ def _load_pil(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
     try:
         with Image.open(path) as im:
+            check_declared_size(path, *im.size)
             im.load()
             mode = im.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
@@ -93,8 +114,10 @@ def _load_pil(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
             has_alpha = mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in im.info)
             im = im.convert("RGBA" if has_alpha else "RGB")
             arr = np.asarray(im, dtype=np.float32) / 255.0
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable image ({exc})") from exc
+    except InputError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        raise InputError(f"{path}: not a readable image ({exc})") from exc
     if has_alpha:
         return np.ascontiguousarray(arr[..., :3]), np.ascontiguousarray(arr[..., 3])
     return arr, None
@@ -104,13 +127,13 @@ def load_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """Load one image file.
 
     Returns ``(rgb, alpha)``: rgb [H,W,3] float32 sRGB-encoded in [0,1]; alpha [H,W] float32 in [0,1] or None.
-    Raises FileNotFoundError for a missing file and ValueError naming the file for an unreadable/corrupt one.
+    Raises FileNotFoundError for a missing file and InputError naming the file for an unreadable/corrupt one.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such image file")
     if path.stat().st_size == 0:
-        raise ValueError(f"{path}: empty image file")
+        raise InputError(f"{path}: empty image file")
     if path.suffix.lower() == ".exr":
         rgb, alpha = _load_exr(path)
     elif _png_bit_depth(path) == 16:
@@ -118,9 +141,9 @@ def load_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     else:
         rgb, alpha = _load_pil(path)
     if rgb.ndim != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
-        raise ValueError(f"{path}: decoded to an unusable shape {rgb.shape}")
+        raise InputError(f"{path}: decoded to an unusable shape {rgb.shape}")
     if not np.isfinite(rgb).all():
-        raise ValueError(f"{path}: image contains non-finite values")
+        raise InputError(f"{path}: image contains non-finite values")
     return rgb.astype(np.float32), alpha
 
 
