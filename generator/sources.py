@@ -1,18 +1,21 @@
 """Object sources: procedural families, mesh files (GLB/glTF, OBJ+MTL, PLY, STL, FBX), folders, lists, and
 local Objaverse-style caches. Every source yields :class:`SourceItem` (uid + how to build it); building
-returns a normalized :class:`ObjectAsset` or raises ``ValueError`` naming the file and the problem.
+returns a normalized :class:`ObjectAsset` or raises :class:`~polysense.core.errors.InputError` naming the file
+and the problem.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import re
 from pathlib import Path
 
 import numpy as np
 
 from polysense.core import frames
+from polysense.core.errors import InputError
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
 from polysense.generator.procedural import make_procedural_asset, procedural_uids
 
@@ -90,15 +93,35 @@ def _to_linear(c_srgb: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def _material_from_trimesh(visual, label: str) -> tuple[Material, np.ndarray | None, np.ndarray | None]:
-    """Material, UVs [V,2] and vertex colours [V,3] from a trimesh visual."""
+def _factor(value, default: float, what: str, warnings: list[str]) -> float:
+    """A material scalar from a file: a finite number, or ``default`` with a warning."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = float("nan")
+    if not np.isfinite(x):
+        warnings.append(f"{what} {value!r} is not a finite number: {default} used")
+        return default
+    return x
+
+
+def _material_from_trimesh(
+    visual, label: str, n_vertices: int, warnings: list[str]
+) -> tuple[Material, np.ndarray | None, np.ndarray | None]:
+    """Material, UVs [V,2] and vertex colours [V,3] from a trimesh visual.
+
+    What a file gets wrong here is recoverable and lands in ``warnings``: a texture that does not decode, UVs
+    or vertex colours of the wrong shape or not finite (dropped), non-finite material factors (defaults)."""
     uv = None
     vcol = None
     mat = getattr(visual, "material", None)
     kind = getattr(visual, "kind", None)
     if kind == "vertex":
-        vc = np.asarray(visual.vertex_colors)[:, :3] / 255.0
-        vcol = _to_linear(vc)
+        vc = np.asarray(visual.vertex_colors, dtype=np.float64)
+        if vc.ndim == 2 and vc.shape[0] == n_vertices and vc.shape[1] >= 3 and np.isfinite(vc).all():
+            vcol = _to_linear(vc[:, :3] / 255.0)
+        else:
+            warnings.append(f"{label}: vertex colours of shape {vc.shape} for {n_vertices} vertices: ignored")
     texture = None
     base = np.array([0.8, 0.8, 0.8])
     roughness, metallic = 0.6, 0.0
@@ -110,14 +133,30 @@ def _material_from_trimesh(visual, label: str) -> tuple[Material, np.ndarray | N
         if factor is None:
             factor = getattr(mat, "diffuse", None)
         if factor is not None:
-            base = _to_linear(np.asarray(factor, dtype=np.float64)[:3] / 255.0)
+            try:
+                f = np.asarray(factor, dtype=np.float64).reshape(-1)[:3]
+            except (TypeError, ValueError):
+                f = np.zeros(0)
+            if f.shape == (3,) and np.isfinite(f).all():
+                base = _to_linear(f / 255.0)
+            else:
+                warnings.append(f"{label}: base colour {factor!r} unusable: grey used")
         if getattr(mat, "metallicFactor", None) is not None:
-            metallic = float(mat.metallicFactor)
+            metallic = _factor(mat.metallicFactor, 0.0, f"{label}: metallic factor", warnings)
         if getattr(mat, "roughnessFactor", None) is not None:
-            roughness = float(mat.roughnessFactor)
+            roughness = _factor(mat.roughnessFactor, 0.6, f"{label}: roughness factor", warnings)
         if img is not None and getattr(visual, "uv", None) is not None:
-            texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
-            uv = np.asarray(visual.uv, dtype=np.float64)  # the base colour factor multiplies it (glTF)
+            from PIL import Image
+
+            try:
+                texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
+                uv = np.asarray(visual.uv, dtype=np.float64)  # the base colour factor multiplies it (glTF)
+            except (OSError, ValueError, TypeError, SyntaxError, Image.DecompressionBombError) as exc:
+                warnings.append(f"{label}: texture does not decode ({exc}): flat colour used")
+                texture = uv = None
+            if uv is not None and (uv.shape != (n_vertices, 2) or not np.isfinite(uv).all()):
+                warnings.append(f"{label}: UVs of shape {uv.shape} for {n_vertices} vertices or not finite: flat colour used")
+                texture = uv = None
     if texture is not None:
         category = "metal" if metallic > 0.5 else "textured_diffuse"
     elif metallic > 0.5:
@@ -159,23 +198,40 @@ def _missing_obj_textures(path: Path) -> list[str]:
     return missing
 
 
+def _load_trimesh_scene(path: Path, ext: str):
+    """``trimesh.load`` of ``path`` as a scene, companion files (MTL, textures, .bin) from its folder.
+
+    trimesh names the geometry after the file and hashes that name as UTF-8, which fails for a file name
+    that is not valid UTF-8 (a surrogate-escaped ``str``); the resolver is given a UTF-8-safe spelling."""
+    import io
+
+    import trimesh
+
+    resolver = trimesh.resolvers.FilePathResolver(str(path))
+    resolver.file_path = os.fsencode(path).decode("utf-8", "replace")
+    resolver.file_name = os.path.basename(resolver.file_path)
+    return trimesh.load(
+        io.BytesIO(path.read_bytes()), file_type=ext[1:], resolver=resolver, force="scene", process=False
+    )
+
+
 def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -> ObjectAsset:
     """Load a mesh file, apply node transforms, move it into the Z-up world and normalize it.
 
     ``up_axis``: "auto" uses the format's convention (``frames.SOURCE_UP_AXIS``: glTF/OBJ Y up, PLY/STL/FBX
     Z up); "Y" or "Z" overrides it (e.g. the Stanford bunny PLY is Y up).
 
-    Raises ValueError (naming the file) for a missing, empty, truncated or unsupported file, a mesh with no
+    Raises InputError (naming the file) for a missing, empty, truncated or unsupported file, a mesh with no
     faces, or non-finite vertices."""
     path = Path(path)
     uid = uid or file_uid(path)
     ext = path.suffix.lower()
     if ext not in MESH_EXTENSIONS:
-        raise ValueError(f"{path}: unsupported extension {ext!r} (supported: {', '.join(MESH_EXTENSIONS)})")
+        raise InputError(f"{path}: unsupported extension {ext!r} (supported: {', '.join(MESH_EXTENSIONS)})")
     if not path.exists():
-        raise ValueError(f"{path}: file does not exist")
+        raise InputError(f"{path}: file does not exist")
     if path.stat().st_size == 0:
-        raise ValueError(f"{path}: file is empty")
+        raise InputError(f"{path}: file is empty")
     warnings: list[str] = []
     raw_parts: list[tuple[np.ndarray, np.ndarray, Material, np.ndarray | None, np.ndarray | None, str]] = []
     if ext == ".fbx":
@@ -197,29 +253,38 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
         if ext == ".obj":
             warnings += [f"missing {m!r}: flat colour used" for m in _missing_obj_textures(path)]
         try:
-            scene = trimesh.load(str(path), force="scene", process=False)
+            scene = _load_trimesh_scene(path, ext)
         except Exception as exc:
-            raise ValueError(f"{path}: could not parse {ext} file ({type(exc).__name__}: {exc})") from exc
+            raise InputError(f"{path}: could not parse {ext} file ({type(exc).__name__}: {exc})") from exc
         try:
             geoms = scene.dump()  # applies every node's world transform (multi-node glTF scenes)
         except Exception as exc:
-            raise ValueError(f"{path}: could not flatten the scene graph ({exc})") from exc
+            raise InputError(f"{path}: could not flatten the scene graph ({exc})") from exc
         for i, g in enumerate(geoms):
             if not hasattr(g, "faces") or len(g.faces) == 0:
                 continue
-            mat, uv, vcol = _material_from_trimesh(g.visual, f"part_{i}")
-            raw_parts.append((np.asarray(g.vertices, float), np.asarray(g.faces, np.int64), mat, uv, vcol, f"part_{i}"))
+            try:
+                v, f = np.asarray(g.vertices, float), np.asarray(g.faces, np.int64)
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise InputError(f"{path}: part {i} has unreadable vertices or faces ({exc})") from exc
+            if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+                raise InputError(f"{path}: part {i} has vertices {v.shape} and faces {f.shape}, not [V,3] and [F,3]")
+            mat, uv, vcol = _material_from_trimesh(g.visual, f"part_{i}", len(v), warnings)
+            raw_parts.append((v, f, mat, uv, vcol, f"part_{i}"))
     if not raw_parts:
-        raise ValueError(f"{path}: contains no triangle faces")
+        raise InputError(f"{path}: contains no triangle faces")
     all_v = np.concatenate([p[0] for p in raw_parts])
     if not np.all(np.isfinite(all_v)):
-        raise ValueError(f"{path}: vertices contain NaN or infinite values")
+        raise InputError(f"{path}: vertices contain NaN or infinite values")
     for v, f, *_ in raw_parts:
         if f.min() < 0 or f.max() >= len(v):
-            raise ValueError(f"{path}: face indices out of range")
+            raise InputError(f"{path}: face indices out of range")
     axes = frames.world_from_source_axes(frames.SOURCE_UP_AXIS[ext] if up_axis == "auto" else up_axis)
     v_axes = all_v @ axes[:3, :3].T
-    norm = normalization_transform(v_axes.min(0), v_axes.max(0))
+    try:
+        norm = normalization_transform(v_axes.min(0), v_axes.max(0))
+    except ValueError as exc:  # every vertex at one point, or a bounding box beyond float range
+        raise InputError(f"{path}: {exc}") from exc
     world_from_source = norm @ axes
     parts = tuple(
         Part(frames.transform_points(world_from_source, v), f, mat, uv=uv, vertex_colors_rgb=vcol, name=name)
