@@ -3,6 +3,11 @@
 A model checkpoint is two files: ``<name>.safetensors`` (weights) and ``<name>.json`` (``{"model_config":
 {...}, "meta": {...}}``). Optimizer state is saved the same way: its tensors in ``<name>.safetensors`` under
 keys ``state.<param index>.<field>``, everything else (param groups, scalar state) in ``<name>.json``.
+
+Loading a model checks the files before it allocates anything: the config's fields (types and ranges), then the
+safetensors header against the architecture the config describes (built on the ``meta`` device: names, shapes,
+floating dtypes), then every weight for NaN / inf. A bad file raises :class:`~polysense.core.errors.InputError`
+naming it; memory stays proportional to the weights file.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from pathlib import Path
 import torch
 
 from polysense.core.atomic_write import atomic_path, write_json_atomic
+from polysense.core.errors import InputError
 from polysense.model.network import ModelConfig, ReconNet
 
 #: The shipped checkpoint (trained with ``polysense train --preset cpu``).
@@ -48,9 +54,21 @@ def read_safetensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     try:
-        return load_file(str(path))
-    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"{path}: not a safetensors file ({exc}); polysense loads safetensors only") from exc
+        return load_file(path)
+    except (SafetensorError, OSError, ValueError, RuntimeError, TypeError, OverflowError) as exc:
+        raise InputError(f"{path}: not a safetensors file ({exc}); polysense loads safetensors only") from exc
+
+
+def read_safetensors_header(path: str | os.PathLike) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """``{tensor name: (dtype, shape)}`` from a safetensors header, without reading any tensor data."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    try:
+        with safe_open(path, framework="pt") as f:
+            return {k: (f.get_slice(k).get_dtype(), tuple(f.get_slice(k).get_shape())) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError, TypeError, OverflowError) as exc:
+        raise InputError(f"{path}: not a safetensors file ({exc}); polysense loads safetensors only") from exc
 
 
 def unwrap(model: torch.nn.Module) -> ReconNet:
@@ -75,18 +93,77 @@ def save_model(path: str | os.PathLike, model: torch.nn.Module, meta: dict | Non
 _ABSENT_MEANS = {"detail_channels": (), "background_cue": False, "surfel_thickness": 0.0}
 
 
+#: Largest value of an integer ModelConfig field a config file may give; layer counts have a smaller cap, so that
+#: building the architecture to compare it with the weights file stays cheap whatever the file says.
+_MAX_WIDTH = 1 << 14
+_MAX_LAYERS = {"depth": 64, "query_layers": 64, "heads": 256}
+
+
+def _check_config_field(name: str, value, default) -> object:
+    """``value`` as the type of ``default`` (the field's default), or ValueError saying why not."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        cap = _MAX_LAYERS.get(name, _MAX_WIDTH)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= cap:
+            raise ValueError(f"{name} must be an integer in [1, {cap}], got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) < 1e30:
+            raise ValueError(f"{name} must be a finite number, got {value!r}")
+        return float(value)
+    if isinstance(default, tuple):
+        ok = isinstance(value, list) and len(value) <= 8
+        ok = ok and all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= _MAX_WIDTH for v in value)
+        if not ok:
+            raise ValueError(f"{name} must be a list of at most 8 integers in [1, {_MAX_WIDTH}], got {value!r}")
+        return tuple(value)
+    return value
+
+
 def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
+    """``(ModelConfig, meta)`` from the JSON beside ``path``; InputError naming it when malformed."""
     cpath = config_path(path)
     if not cpath.is_file():
         raise FileNotFoundError(f"{cpath}: checkpoint config JSON missing beside {Path(path).name}")
     try:
         data = json.loads(cpath.read_text())
-        fields = {f.name for f in dataclasses.fields(ModelConfig)}
-        given = {k: tuple(v) if isinstance(v, list) else v for k, v in data["model_config"].items() if k in fields}
+        if not isinstance(data, dict) or not isinstance(data.get("model_config"), dict):
+            raise ValueError("no 'model_config' object")
+        defaults = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
+        given = {k: _check_config_field(k, v, defaults[k]) for k, v in data["model_config"].items() if k in defaults}
         cfg = ModelConfig(**{**_ABSENT_MEANS, **given})
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{cpath}: malformed checkpoint config ({exc})") from exc
-    return cfg, data.get("meta", {})
+    except (KeyError, TypeError, ValueError, RecursionError) as exc:  # RecursionError: absurdly nested JSON
+        raise InputError(f"{cpath}: malformed checkpoint config ({exc})") from exc
+    meta = data.get("meta", {})
+    return cfg, meta if isinstance(meta, dict) else {}
+
+
+_FLOAT_DTYPES = ("F16", "BF16", "F32", "F64")
+
+
+def _check_weights_header(path: Path, cfg: ModelConfig) -> None:
+    """The weights file holds exactly the tensors ``cfg``'s architecture has, in their shapes, as floats."""
+    header = read_safetensors_header(path)
+    try:
+        with torch.device("meta"):  # no memory: only names and shapes
+            expected = {k: tuple(t.shape) for k, t in ReconNet(cfg).state_dict().items()}
+    except (RuntimeError, ValueError, TypeError, ZeroDivisionError) as exc:
+        raise InputError(f"{config_path(path)}: the config does not describe a buildable model ({exc})") from exc
+    missing = sorted(set(expected) - set(header))
+    unexpected = sorted(set(header) - set(expected))
+    if missing or unexpected:
+        raise InputError(
+            f"{path}: weights do not match the config (missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
+    for name, shape in expected.items():
+        dtype, got = header[name]
+        if got != shape:
+            raise InputError(f"{path}: tensor {name} has shape {list(got)}, the config's model needs {list(shape)}")
+        if dtype not in _FLOAT_DTYPES:
+            raise InputError(f"{path}: tensor {name} has dtype {dtype}; weights must be floating point")
 
 
 def load_model(
@@ -98,13 +175,14 @@ def load_model(
         hint = " (train one with `polysense train --preset cpu`)" if path == DEFAULT_CHECKPOINT else ""
         raise FileNotFoundError(f"{path}: no such checkpoint{hint}")
     cfg, _ = load_model_config(path)
+    _check_weights_header(path, cfg)
     state = read_safetensors(path)
+    for name, t in state.items():
+        if not torch.isfinite(t).all():
+            bad = int((~torch.isfinite(t)).sum())
+            raise InputError(f"{path}: tensor {name} has {bad} NaN or infinite values")
     model = ReconNet(cfg)
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(
-            f"{path}: weights do not match the config (missing {missing[:5]}, unexpected {unexpected[:5]})"
-        )
+    model.load_state_dict(state, strict=True)  # names, shapes and dtypes were checked above
     return model.to(device).eval(), cfg
 
 
