@@ -10,7 +10,7 @@ DEBS   := libegl1 libgl1 libgl1-mesa-dri libllvm19 libx11-6 libxrender1 libxfixe
           libxcb1 libxext6 libsm6 libxxf86vm1
 DEMO   ?= out/demo
 
-.PHONY: setup system-deps demo test lint addon templates bench checkpoint figures heldout compare clean-demo
+.PHONY: setup system-deps demo test test-quick lint addon templates bench checkpoint figures heldout compare clean-demo
 
 setup: $(STAMP)
 
@@ -38,8 +38,14 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# The quick loop: everything but the tests marked slow (tests/conftest.py), under two minutes on 2 cores.
+test-quick: setup
+	$(PY) -m pytest -q -m "not slow"
+
+LINTED := core generator model addon bench demo cli tests blend_templates
 lint: setup
-	$(PY) -m ruff check generator model addon tests blend_templates
+	$(PY) -m ruff format --check $(LINTED)
+	$(PY) -m ruff check $(LINTED)
 
 addon: setup
 	$(PY) addon/build_extension.py --out dist/

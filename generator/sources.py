@@ -155,7 +155,9 @@ def _material_from_trimesh(
                 warnings.append(f"{label}: texture does not decode ({exc}): flat colour used")
                 texture = uv = None
             if uv is not None and (uv.shape != (n_vertices, 2) or not np.isfinite(uv).all()):
-                warnings.append(f"{label}: UVs of shape {uv.shape} for {n_vertices} vertices or not finite: flat colour used")
+                warnings.append(
+                    f"{label}: UVs of shape {uv.shape} for {n_vertices} vertices or not finite: flat colour used"
+                )
                 texture = uv = None
     if texture is not None:
         category = "metal" if metallic > 0.5 else "textured_diffuse"
