@@ -176,6 +176,7 @@ def test_reconstruct_operator_failures_reported(tmp_path, ext_zip):
     assert "FAILURES_OK" in out
 
 
+@pytest.mark.slow
 def test_reconstruct_operator_end_to_end(tmp_path, ext_zip):
     if importlib.util.find_spec("torch") is None:
         pytest.skip("torch not installed")

@@ -54,6 +54,7 @@ def test_dataset_format_files(tmp_path):
     assert not (root / ".tmp").exists()
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_and_overwrite_redoes(tmp_path):
     cfg = _cfg(tmp_path, count=2)
     run(cfg, progress=False)
@@ -118,6 +119,7 @@ def test_bad_assets_recorded_and_skipped(tmp_path):
     assert len(fmt.list_objects(cfg.out)) == 1
 
 
+@pytest.mark.slow
 def test_timeout_kills_worker_and_resume_finishes(tmp_path):
     from polysense.generator.surface_points import PointsConfig
 
@@ -157,6 +159,7 @@ def test_worker_crash_is_recorded_and_run_continues(tmp_path):
     assert all("crashed" in f["error"] for f in s.failed)
 
 
+@pytest.mark.slow
 def test_sigkill_and_restart_loses_nothing(tmp_path):
     out = tmp_path / "ds"
     cmd = [

@@ -36,6 +36,7 @@ def _geometric(terms) -> float:
     return float((terms["point_err"] + terms["chamfer"] + terms["normal"] + terms["fg"]).detach())
 
 
+@pytest.mark.slow
 def test_overfitting_one_scene_drops_loss_10x(fake_root):
     cfg = preset("tiny")
     ds = ObjectDataset(fake_root, cfg.data, "train")
@@ -162,6 +163,7 @@ def _ddp_worker(rank: int, world: int, port: int, cfg_json: str, out_dir: str) -
     torch.distributed.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_two_gloo_processes_end_identical(fake_root, tmp_path):
     import torch.multiprocessing as mp
 
@@ -188,6 +190,7 @@ def test_ddp_two_gloo_processes_end_identical(fake_root, tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_torchrun_command_line_two_processes(fake_root, tmp_path):
     """The documented multi-process entry: torchrun with the gloo backend on the CPU."""
     import shutil
