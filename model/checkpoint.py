@@ -4,16 +4,18 @@ A model checkpoint is two files: ``<name>.safetensors`` (weights) and ``<name>.j
 {...}, "meta": {...}}``). Optimizer state is saved the same way: its tensors in ``<name>.safetensors`` under
 keys ``state.<param index>.<field>``, everything else (param groups, scalar state) in ``<name>.json``.
 
-Loading a model checks the files before it allocates anything: the config's fields (types and ranges), then the
-safetensors header against the architecture the config describes (built on the ``meta`` device: names, shapes,
-floating dtypes), then every weight for NaN / inf. A bad file raises :class:`~polysense.core.errors.InputError`
-naming it; memory stays proportional to the weights file.
+Loading a model checks the files as it goes, so that memory stays proportional to the weights file whatever the
+files say: the config's fields (types and ranges), the safetensors header (floating dtypes), the architecture the
+config describes (built with its parameters counted, stopped once they exceed the file's tensors), its tensor
+names and shapes against the header, then every weight for NaN / inf. A bad file raises
+:class:`~polysense.core.errors.InputError` naming it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 
@@ -93,10 +95,11 @@ def save_model(path: str | os.PathLike, model: torch.nn.Module, meta: dict | Non
 _ABSENT_MEANS = {"detail_channels": (), "background_cue": False, "surfel_thickness": 0.0}
 
 
-#: Largest value of an integer ModelConfig field a config file may give; layer counts have a smaller cap, so that
-#: building the architecture to compare it with the weights file stays cheap whatever the file says.
-_MAX_WIDTH = 1 << 14
-_MAX_LAYERS = {"depth": 64, "query_layers": 64, "heads": 256}
+#: Ranges a config file's ModelConfig fields must lie in: ten times the shipped model's widths and more, small
+#: enough that no single tensor of the architecture exceeds ~256 MiB (dim x dim x mlp_ratio floats).
+_MAX_WIDTH = 2048
+_MAX_INT = {"depth": 64, "query_layers": 64, "heads": 256, "patch": 64, "image_size": 4096}
+_MAX_FLOAT = {"mlp_ratio": 16.0}
 
 
 def _check_config_field(name: str, value, default) -> object:
@@ -106,13 +109,15 @@ def _check_config_field(name: str, value, default) -> object:
             raise ValueError(f"{name} must be true or false, got {value!r}")
         return value
     if isinstance(default, int):
-        cap = _MAX_LAYERS.get(name, _MAX_WIDTH)
+        cap = _MAX_INT.get(name, _MAX_WIDTH)
         if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= cap:
             raise ValueError(f"{name} must be an integer in [1, {cap}], got {value!r}")
         return value
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) < 1e30:
             raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if name in _MAX_FLOAT and not 0 < value <= _MAX_FLOAT[name]:
+            raise ValueError(f"{name} must be in (0, {_MAX_FLOAT[name]}], got {value!r}")
         return float(value)
     if isinstance(default, tuple):
         ok = isinstance(value, list) and len(value) <= 8
@@ -144,14 +149,40 @@ def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
 _FLOAT_DTYPES = ("F16", "BF16", "F32", "F64")
 
 
-def _check_weights_header(path: Path, cfg: ModelConfig) -> None:
-    """The weights file holds exactly the tensors ``cfg``'s architecture has, in their shapes, as floats."""
+class _TooManyParameters(Exception):
+    pass
+
+
+def _build_checked(path: Path, cfg: ModelConfig) -> ReconNet:
+    """``ReconNet(cfg)``, once its tensors are known to be exactly those in the weights file's header.
+
+    The build counts parameters as modules register them and stops as soon as they exceed the header's elements,
+    so a config describing a far larger model than the file holds never allocates it."""
     header = read_safetensors_header(path)
+    for name, (dtype, _) in header.items():
+        if dtype not in _FLOAT_DTYPES:
+            raise InputError(f"{path}: tensor {name} has dtype {dtype}; weights must be floating point")
+    budget = sum(math.prod(shape) for _, shape in header.values())
+    counted = 0
+
+    def count(module, name, param) -> None:
+        nonlocal counted
+        counted += 0 if param is None else param.numel()
+        if counted > budget:
+            raise _TooManyParameters
+
+    hook = torch.nn.modules.module.register_module_parameter_registration_hook(count)
     try:
-        with torch.device("meta"):  # no memory: only names and shapes
-            expected = {k: tuple(t.shape) for k, t in ReconNet(cfg).state_dict().items()}
+        model = ReconNet(cfg)
+    except _TooManyParameters:
+        raise InputError(
+            f"{config_path(path)}: the config describes a model of more than the {budget:,} weights {path.name} holds"
+        ) from None
     except (RuntimeError, ValueError, TypeError, ZeroDivisionError) as exc:
         raise InputError(f"{config_path(path)}: the config does not describe a buildable model ({exc})") from exc
+    finally:
+        hook.remove()
+    expected = {k: tuple(t.shape) for k, t in model.state_dict().items()}
     missing = sorted(set(expected) - set(header))
     unexpected = sorted(set(header) - set(expected))
     if missing or unexpected:
@@ -159,11 +190,11 @@ def _check_weights_header(path: Path, cfg: ModelConfig) -> None:
             f"{path}: weights do not match the config (missing {missing[:5]}, unexpected {unexpected[:5]})"
         )
     for name, shape in expected.items():
-        dtype, got = header[name]
-        if got != shape:
-            raise InputError(f"{path}: tensor {name} has shape {list(got)}, the config's model needs {list(shape)}")
-        if dtype not in _FLOAT_DTYPES:
-            raise InputError(f"{path}: tensor {name} has dtype {dtype}; weights must be floating point")
+        if header[name][1] != shape:
+            raise InputError(
+                f"{path}: tensor {name} has shape {list(header[name][1])}, the config's model needs {list(shape)}"
+            )
+    return model
 
 
 def load_model(
@@ -175,13 +206,12 @@ def load_model(
         hint = " (train one with `polysense train --preset cpu`)" if path == DEFAULT_CHECKPOINT else ""
         raise FileNotFoundError(f"{path}: no such checkpoint{hint}")
     cfg, _ = load_model_config(path)
-    _check_weights_header(path, cfg)
+    model = _build_checked(path, cfg)
     state = read_safetensors(path)
     for name, t in state.items():
         if not torch.isfinite(t).all():
             bad = int((~torch.isfinite(t)).sum())
             raise InputError(f"{path}: tensor {name} has {bad} NaN or infinite values")
-    model = ReconNet(cfg)
     model.load_state_dict(state, strict=True)  # names, shapes and dtypes were checked above
     return model.to(device).eval(), cfg
 
