@@ -1,7 +1,9 @@
 """Build the installable Blender extension zip: ``python addon/build_extension.py --out dist/``.
 
 Steps: build the pure-Python polysense wheel (``pip wheel --no-deps`` from a staged copy of the project
-without model checkpoints), stage ``addon/`` with the wheel under ``wheels/`` and a manifest listing it,
+holding only what Blender runs: ``polysense.core``, ``polysense.addon`` and the model's network, training
+data helpers and reconstruction, without checkpoints; no generator, evaluation, benches, demos, CLI or
+tests), stage ``addon/`` (without this build script) with the wheel under ``wheels/`` and a manifest listing it,
 then run Blender's own extension builder (``blender_ext.py build``, found next to the installed ``bpy``
 module). The checked-in ``addon/blender_manifest.toml`` is never edited; ``addon/wheels/`` (git-ignored)
 receives a copy of the wheel so the source folder also works as a linked development extension.
@@ -20,9 +22,36 @@ from pathlib import Path
 
 ADDON_DIR = Path(__file__).resolve().parent
 PROJECT_DIR = ADDON_DIR.parent
-#: Project entries copied into the wheel build staging folder (checkpoints and build outputs stay out).
-_PROJECT_ENTRIES = ("pyproject.toml", "README.md", "core", "generator", "model", "addon", "bench", "demo", "cli")
+#: The packages the bundled wheel carries: what the add-on imports in Blender (core), itself, and the model
+#: for an in-process reconstruction when Blender's Python has torch (reconstruction imports training.data).
+BUNDLED_PACKAGES = (
+    "polysense.core",
+    "polysense.addon",
+    "polysense.model",
+    "polysense.model.training",
+    "polysense.model.reconstruction",
+)
+#: Project folders copied into the wheel build staging folder (checkpoints and build outputs stay out).
+_BUNDLED_DIRS = ("core", "addon", "model")
 _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "checkpoints", "wheels", "*.blend1", ".*")
+#: Left out of the staged model/ (not run by Blender) and of the extension's own folder (a build tool).
+_IGNORE_STAGED = shutil.ignore_patterns(
+    "__pycache__", "*.pyc", "checkpoints", "wheels", "*.blend1", ".*", "evaluation", "build_extension.py"
+)
+
+
+def staged_pyproject(text: str) -> str:
+    """The project's pyproject.toml for the bundled wheel: only :data:`BUNDLED_PACKAGES`, no console script."""
+    package_dir = ", ".join(f'"polysense.{d}" = "{d}"' for d in _BUNDLED_DIRS)
+    packages = "".join(f'    "{p}",\n' for p in BUNDLED_PACKAGES)
+    text, n_dir = re.subn(r"(?m)^package-dir\s*=.*$", f"package-dir = {{ {package_dir} }}", text)
+    text, n_pkg = re.subn(r"(?ms)^packages\s*=\s*\[.*?^\]", f"packages = [\n{packages}]", text)
+    text, _ = re.subn(r"(?ms)^\[project\.scripts\]\n.*?(?=^\[)", "", text)
+    if (n_dir, n_pkg) != (1, 1):
+        raise RuntimeError(
+            "build_extension: pyproject.toml must have one 'package-dir = {...}' and one 'packages = [...]'"
+        )
+    return text
 
 
 def find_blender_ext_cli() -> Path:
@@ -44,12 +73,10 @@ def build_wheel(work_dir: Path) -> Path:
     """Build the pure-Python polysense wheel into ``work_dir/wheel`` and return its path."""
     src = work_dir / "src"
     src.mkdir(parents=True)
-    for entry in _PROJECT_ENTRIES:
-        path = PROJECT_DIR / entry
-        if path.is_dir():
-            shutil.copytree(path, src / entry, ignore=_IGNORE)
-        elif path.exists():
-            shutil.copy2(path, src / entry)
+    for entry in _BUNDLED_DIRS:
+        shutil.copytree(PROJECT_DIR / entry, src / entry, ignore=_IGNORE_STAGED)
+    shutil.copy2(PROJECT_DIR / "README.md", src / "README.md")
+    (src / "pyproject.toml").write_text(staged_pyproject((PROJECT_DIR / "pyproject.toml").read_text()))
     out = work_dir / "wheel"
     cmd = [sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "--no-build-isolation", "-q", "-w", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -65,7 +92,7 @@ def build_wheel(work_dir: Path) -> Path:
 
 def stage_extension(stage: Path, wheel: Path) -> Path:
     """Copy ``addon/`` to ``stage`` with the wheel in ``wheels/`` and a manifest that lists it."""
-    shutil.copytree(ADDON_DIR, stage, ignore=_IGNORE)
+    shutil.copytree(ADDON_DIR, stage, ignore=_IGNORE_STAGED)
     (stage / "wheels").mkdir()
     shutil.copy2(wheel, stage / "wheels" / wheel.name)
     manifest = (ADDON_DIR / "blender_manifest.toml").read_text()

@@ -122,3 +122,31 @@ def test_external_python_missing_torch_is_reported(tmp_path):
     script.chmod(0o755)
     with pytest.raises(rr.ReconstructError, match="cannot import torch.*No module named 'torch'"):
         rr.check_external_python(str(script))
+
+
+@pytest.mark.slow
+def test_bundled_wheel_carries_only_what_blender_runs(tmp_path):
+    """The extension's wheel: core, the add-on and the model's network, training data and reconstruction;
+    no generator, evaluation, benches, demos, CLI, tests, checkpoints or the build script itself."""
+    import importlib.util
+    import zipfile
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "build_extension", Path(__file__).resolve().parents[2] / "addon" / "build_extension.py"
+    )
+    build_extension = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(build_extension)
+    names = zipfile.ZipFile(build_extension.build_wheel(tmp_path)).namelist()
+    for must in (
+        "polysense/core/frames.py",
+        "polysense/addon/__init__.py",
+        "polysense/addon/blender_manifest.toml",
+        "polysense/model/network.py",
+        "polysense/model/reconstruction/reconstruct.py",
+    ):
+        assert must in names, must
+    parts = {n.split("/")[1] for n in names if n.startswith("polysense/")}
+    assert parts == {"core", "addon", "model"}, parts
+    assert not [n for n in names if "/evaluation/" in n or n.endswith(("build_extension.py", ".safetensors"))]
+    assert not [n for n in names if n.endswith("entry_points.txt")]
