@@ -2,7 +2,7 @@
 :mod:`polysense.bench.synthetic_scene` (no trained model needed).
 
 ``python -m polysense.bench.bench_merge`` (or :func:`main`) writes ``docs/bench_merge.md`` and
-``docs/bench_merge.png``: merge / incremental-merge / TSDF-mesh time and peak memory against the number of
+``docs/bench_merge.png``: merge / TSDF-mesh time and peak memory against the number of
 views (1-32) and against the resolution, and the merged vs pixel-aligned count curves.
 """
 
@@ -61,8 +61,8 @@ def _timed(fn, repeats: int = 3) -> tuple[float, float]:
 def run_benchmark(
     view_counts=(1, 2, 4, 8, 16, 32), resolutions=(64, 96, 128), base_res: int = 96, mesh_res: int = 96
 ) -> dict:
-    """Times merge / incremental merge / TSDF mesh against views (at ``base_res``) and resolution (8 views)."""
-    from polysense.model.reconstruction.merge import IncrementalMerger, merge_gaussians
+    """Times merge / TSDF mesh against views (at ``base_res``) and resolution (8 views)."""
+    from polysense.model.reconstruction.merge import merge_gaussians
     from polysense.model.reconstruction.mesh_extract import MeshConfig, extract_mesh
 
     mesh = scene.bumpy_sphere_mesh()
@@ -75,12 +75,6 @@ def run_benchmark(
         t_merge, mem_merge = _timed(lambda g=g: merge_gaussians(g))
         merged = merge_gaussians(g)
 
-        def incremental(v=v):
-            inc = IncrementalMerger()
-            for i in range(v):
-                inc.add(scene.pixel_gaussians_from_views(views, [i]))
-
-        t_inc, _ = _timed(incremental, repeats=1)
         t_mesh, mem_mesh = _timed(
             lambda v=v: extract_mesh(
                 views.depth_z[:v],
@@ -94,7 +88,7 @@ def run_benchmark(
         )
         rows_views.append(
             {"views": v, "pixel_count": len(g), "merged_count": len(merged), "merge_s": t_merge, "merge_peak_mib": mem_merge,
-             "incremental_total_s": t_inc, "mesh_s": t_mesh, "mesh_peak_mib": mem_mesh}
+             "mesh_s": t_mesh, "mesh_peak_mib": mem_mesh}
         )  # fmt: skip
     for res in resolutions:
         K, wfc = scene.orbit_cameras(8, res)
@@ -134,18 +128,18 @@ def write_report(result: dict, out_dir: Path) -> None:
         f"Synthetic input: exact ray-cast depth of a {result['mesh']}, pixel-aligned Gaussians built by "
         f"`synthetic_scene.pixel_gaussians_from_views`; {result['torch_threads']} torch threads; CPU. "
         "Regenerate with `python -m polysense.bench.bench_merge`. Times are the best of 3 (merge) or one run "
-        "(incremental, mesh); memory is the peak increase of the process's resident set while the call runs "
+        "(mesh); memory is the peak increase of the process's resident set while the call runs "
         "(sampled every ms from /proc; allocator reuse can hide part of it, so read it as a lower bound).",
         "",
         f"## Against the number of views ({result['base_resolution']}², TSDF grid {result['mesh_resolution']}³)",
         "",
-        "| views | pixel-aligned | merged | merge (ms) | merge peak (MiB) | incremental, all adds (ms) | mesh (ms) | mesh peak (MiB) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| views | pixel-aligned | merged | merge (ms) | merge peak (MiB) | mesh (ms) | mesh peak (MiB) |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rv:
         lines.append(
             f"| {r['views']} | {r['pixel_count']} | {r['merged_count']} | {1e3 * r['merge_s']:.1f} | {r['merge_peak_mib']:.1f} | "
-            f"{1e3 * r['incremental_total_s']:.1f} | {1e3 * r['mesh_s']:.0f} | {r['mesh_peak_mib']:.0f} |"
+            f"{1e3 * r['mesh_s']:.0f} | {r['mesh_peak_mib']:.0f} |"
         )
     lines += [
         "",
@@ -163,7 +157,6 @@ def write_report(result: dict, out_dir: Path) -> None:
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     v = [r["views"] for r in rv]
     ax[0].plot(v, [1e3 * r["merge_s"] for r in rv], "o-", label="merge (batch)")
-    ax[0].plot(v, [1e3 * r["incremental_total_s"] for r in rv], "s-", label="incremental (sum of adds)")
     ax[0].plot(v, [1e3 * r["mesh_s"] for r in rv], "^-", label="TSDF mesh")
     ax[0].set(xlabel="views", ylabel="ms", title="time vs views", xscale="log", yscale="log")
     ax[0].legend()

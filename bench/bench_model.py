@@ -1,7 +1,12 @@
 """Benchmark of the reconstruction model on the CPU: inference time per stage and peak memory against the
-number of views, and training throughput (samples/s, data-wait fraction). Writes docs/bench_model.md + .png.
+number of views, pose-free and with known poses, beside a previous release measured in the same run, and
+training throughput (samples/s, data-wait fraction). Writes docs/bench_model.md + .png.
 
-    python -m polysense.bench.bench_model [--data DATASET_ROOT] [--checkpoint PATH] [--out docs/bench_model]
+    python -m polysense.bench.bench_model [--previous REV] [--data DATASET_ROOT] [--checkpoint PATH] [--out docs/bench_model]
+
+``--previous REV`` exports git revision REV of this repository (``git archive``), installs it into a temporary
+folder (``pip install --no-deps --target``) and runs that revision's own model benchmark first, in a
+subprocess on the same inputs and machine, so the two releases' times are side by side from one run.
 
 Inference inputs are 128^2 RGBA PNGs (smooth random blobs on transparent backgrounds) written to a
 temporary folder, run through :func:`polysense.model.reconstruction.reconstruct.reconstruct_files` with a loaded model
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import resource
 import statistics
 import tempfile
@@ -24,6 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from polysense.core import dataset_format, frames
+from polysense.core.cameras import Camera
 from polysense.model import checkpoint as ckpt
 from polysense.model.network import ModelConfig, ReconNet
 from polysense.model.reconstruction.config import ReconstructConfig
@@ -33,13 +41,13 @@ STAGES = (
     "load_images",
     "reference_view",
     "network",
-    "align_views",
-    "consistency_filter",
+    "hull_fusion",
     "merge",
     "write_gaussians",
     "mesh",
     "write_cameras",
 )
+ORBIT_RADIUS = 1.85  # known-pose runs: cameras on an orbit looking at the origin (the generator's mean radius)
 
 
 def _blob_image(rng: np.random.Generator, size: int) -> np.ndarray:
@@ -54,7 +62,30 @@ def _blob_image(rng: np.random.Generator, size: int) -> np.ndarray:
     return out
 
 
-def bench_inference(rec: Reconstructor, views: list[int], size: int, repeats: int, tmp: Path) -> list[dict]:
+def _orbit_cameras_json(paths: list[Path], size: int, out: Path) -> Path:
+    """A cameras.json placing the inputs on an orbit (even azimuths, 20 deg elevation) around the origin."""
+    K = frames.K_from_fov(math.radians(49.1), size, size)
+    cams = [
+        Camera(
+            K,
+            frames.look_at_world_from_cam_cv(
+                frames.orbit_eye_world(ORBIT_RADIUS, math.radians(20.0), 2 * math.pi * i / len(paths)), np.zeros(3)
+            ),
+            size,
+            size,
+        )
+        for i in range(len(paths))
+    ]
+    dataset_format.write_json_atomic(
+        out, dataset_format.cameras_json(cams, {i: {"rgb": str(p)} for i, p in enumerate(paths)})
+    )
+    return out
+
+
+def bench_inference(
+    rec: Reconstructor, views: list[int], size: int, repeats: int, tmp: Path, known_poses: bool = False
+) -> list[dict]:
+    """Median stage times per view count; ``known_poses``: with an orbit cameras.json (hull fusion runs)."""
     from PIL import Image
 
     rng = np.random.default_rng(0)
@@ -65,13 +96,14 @@ def bench_inference(rec: Reconstructor, views: list[int], size: int, repeats: in
         paths.append(p)
     rows = []
     for v in views:
+        poses = _orbit_cameras_json(paths[:v], size, tmp / f"cameras_{v}.json") if known_poses else None
         runs = []
         for r in range(repeats + 1):
             t0 = time.perf_counter()
             out = reconstruct_files(
                 paths[:v],
                 tmp / f"out_{v}",
-                ReconstructConfig(outputs=("gaussians", "mesh", "cameras")),
+                dataclasses.replace(rec.config, outputs=("gaussians", "mesh", "cameras"), poses=poses),
                 reconstructor=rec,
             )
             wall = time.perf_counter() - t0
@@ -92,35 +124,71 @@ def bench_inference(rec: Reconstructor, views: list[int], size: int, repeats: in
     return rows
 
 
-def bench_add_views(model: ReconNet, n_views: int, size: int, tmp: Path) -> list[dict]:
-    """Seconds of each ``add_views`` call (one new view, up to ``n_views``) for the joint reconstructor (the
-    network reruns every view so far) and the ``incremental`` one (only the new view): Result only, no files."""
-    from PIL import Image
+def previous_release_rows(rev: str, views: list[int], size: int, repeats: int) -> list[dict]:
+    """Rows of revision ``rev``'s own model benchmark (its JSON lines), run in a subprocess from an install of
+    that revision; [] with a message when it cannot run (not a git checkout, unknown revision)."""
+    import subprocess
+    import sys
 
-    rng = np.random.default_rng(1)
-    paths = []
-    for i in range(n_views):
-        p = tmp / f"add_{i:02d}.png"
-        Image.fromarray(_blob_image(rng, size), "RGBA").save(p)
-        paths.append(p)
-    times = {}
-    for name, incremental in (("joint", False), ("incremental", True)):
-        rec = Reconstructor(ReconstructConfig(incremental=incremental), model=model)
-        rec.reconstruct(paths[:1])  # warm-up
-        rec.reconstruct(paths[:1])
-        ts = []
-        for p in paths[1:]:
-            t0 = time.perf_counter()
-            rec.add_views([p])
-            ts.append(time.perf_counter() - t0)
-        times[name] = ts
-    rows = [
-        {"views_after": k + 2, "joint_s": times["joint"][k], "incremental_s": times["incremental"][k]}
-        for k in range(n_views - 1)
-    ]
-    for r in rows:
-        print(json.dumps(r))
-    return rows
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as td:
+        src, pkg = Path(td) / "src", Path(td) / "pkg"
+        src.mkdir()
+        try:
+            archive = subprocess.run(["git", "-C", str(root), "archive", rev], check=True, capture_output=True)
+            subprocess.run(["tar", "-x", "-C", str(src)], input=archive.stdout, check=True)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "pip",
+                    "install",
+                    "-q",
+                    "--no-deps",
+                    "--no-build-isolation",
+                    "--target",
+                    str(pkg),
+                    str(src),
+                ],
+                check=True,
+                capture_output=True,
+            )
+        except (subprocess.CalledProcessError, FileNotFoundError) as exc:
+            print(f"bench_model: previous release {rev} not benchmarked: {exc}")
+            return []
+        module = (
+            "polysense.bench.bench_model"
+            if (src / "bench" / "bench_model.py").is_file()
+            else "polysense.model.bench_model"
+        )
+        cmd = [
+            sys.executable,
+            "-m",
+            module,
+            "--views",
+            *map(str, views),
+            "--input-size",
+            str(size),
+            "--repeats",
+            str(repeats),
+            "--out",
+            str(Path(td) / "out" / "bench"),
+        ]
+        run = subprocess.run(
+            cmd, capture_output=True, text=True, env={**__import__("os").environ, "PYTHONPATH": str(pkg)}
+        )
+    rows = []
+    for line in run.stdout.splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and "views" in row and "wall_s" in row:
+            rows.append(row)
+    first: dict[int, dict] = {}
+    for r in rows:  # the first table of each view count: that release's default settings
+        first.setdefault(r["views"], r)
+    return [first[v] for v in sorted(first)]
 
 
 def bench_training(data: str, steps: int, tmp: Path) -> dict:
@@ -153,77 +221,69 @@ def _share_of_network(row: dict, stages: tuple[str, ...]) -> str:
     return f"{row['views']} view{'s' if row['views'] != 1 else ''} {pct:.0f} %"
 
 
-def write_report(
-    out: Path, rows: list[dict], train_row: dict | None, meta: dict, add_rows: list[dict] | None = None
-) -> None:
+def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fmt = lambda x: "–" if x is None else (f"{x:.3f}" if isinstance(x, float) else str(x))  # noqa: E731
+    prev = meta.get("previous")
     lines = [
         "# Model benchmark (CPU)",
         "",
-        f"Generated by `python -m polysense.bench.bench_model`. Machine: {meta['threads']} torch threads, "
-        f"{meta['device']}; model: {meta['model']} ({meta['params_m']:.2f} M parameters, input {meta['image_size']}²); "
-        f"inputs {meta['input_size']}² RGBA PNGs; median of {meta['repeats']} runs after a warm-up. "
-        "`wall` is image files to written `gaussians.ply`/`cameras.json`/mesh, model loading excluded.",
+        f"Generated by `python -m polysense.bench.bench_model{' --previous ' + prev if prev else ''}`. Machine: "
+        f"{meta['threads']} torch threads, {meta['device']}; model: {meta['model']} ({meta['params_m']:.2f} M "
+        f"parameters, input {meta['image_size']}²); inputs {meta['input_size']}² RGBA PNGs; median of "
+        f"{meta['repeats']} runs after a warm-up. `wall` is image files to written `gaussians.ply`/`cameras.json`/"
+        "mesh, model loading excluded. Stage columns are the pose-free run's; `hull fusion` is the known-pose "
+        "run's (an orbit cameras.json)."
+        + (
+            f" `previous` is revision {prev}'s own benchmark (its default settings), run first in the same process "
+            "tree on the same machine."
+            if prev
+            else ""
+        ),
         "",
-        "| views | load images s | reference view s | network s | align views s | prune + consistency filter s | merge s | write PLY s | mesh s | wall s | wall s, `--reference first` | Gaussians written | pixel Gaussians | merged | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| views | load images s | reference view s | network s | merge s | write PLY s | mesh s | wall s, pose-free | "
+        "hull fusion s | wall s, known poses | wall s, previous | Gaussians written | pixel Gaussians | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(
-            "| "
-            + " | ".join(
-                fmt(r.get(k))
-                for k in (
-                    "views",
-                    "load_images",
-                    "reference_view",
-                    "network",
-                    "align_views",
-                    "consistency_filter",
-                    "merge",
-                    "write_gaussians",
-                    "mesh",
-                    "wall_s",
-                    "wall_first_s",
-                    "gaussians_written",
-                    "pixel_gaussians",
-                    "merged",
-                    "peak_rss_mb",
-                )
-            )
-            + " |"
+        keys = (
+            "views",
+            "load_images",
+            "reference_view",
+            "network",
+            "merge",
+            "write_gaussians",
+            "mesh",
+            "wall_s",
+            "hull_fusion_known",
+            "wall_known_s",
+            "wall_previous_s",
+            "gaussians_written",
+            "pixel_gaussians",
+            "peak_rss_mb",
         )
-    if len(rows) >= 2:
-        a, b = rows[0], rows[-1]
+        lines.append("| " + " | ".join(fmt(r.get(k)) for k in keys) + " |")
+    ratios = [r for r in rows if r.get("wall_previous_s")]
+    if ratios:
         lines += [
             "",
-            f"Growth from {a['views']} to {b['views']} views: network x{b['network'] / a['network']:.2f}, "
-            f"wall x{b['wall_s'] / a['wall_s']:.2f} (views x{b['views'] / a['views']:.0f}). The reference view "
-            "(model/reconstruction/reference_view.py) reconstructs every view alone and compares the shapes of at most 8 "
-            "of them, so its cost stops growing with the square of the views at 8; `--reference first` "
-            "skips it.",
+            "Pose-free wall time against the previous release: "
+            + ", ".join(
+                f"{r['views']} view{'s' if r['views'] != 1 else ''} x{r['wall_s'] / r['wall_previous_s']:.2f}"
+                for r in ratios
+            )
+            + ".",
         ]
-        merging = ", ".join(_share_of_network(r, ("merge",)) for r in rows if r["network"])
-        stage = ", ".join(_share_of_network(r, ("consistency_filter", "merge")) for r in rows if r["network"])
+    no_mesh = [r for r in rows if r["views"] == 4]
+    if no_mesh:
+        r = no_mesh[0]
+        to_ply = r["wall_s"] - (r.get("mesh") or 0.0)
         lines += [
             "",
-            f"Merging (`merge_gaussians`) as a share of network time: {merging}. With the pruning and the "
-            f"consistency filter before it: {stage} "
-            "(issue aim: under 10 % at 8 views).",
+            f"4 views to `gaussians.ply` + `cameras.json` (wall less the mesh): {to_ply:.3f} s pose-free, "
+            f"{r['wall_known_s'] - (r.get('mesh_known') or 0.0):.3f} s with known poses; the mesh "
+            f"{r.get('mesh') or 0.0:.3f} s more (issue aims: 0.5 s and 0.3 s).",
         ]
-    if add_rows:
-        lines += [
-            "",
-            "## Adding one view at a time (`add_views`)",
-            "",
-            "Seconds per call that adds one view (network, registration, merge; no files). Joint: the network "
-            "attends over all views, so every call reruns them all. `incremental=True`: only the new view.",
-            "",
-            "| views after the call | joint s | incremental s |",
-            "|---|---|---|",
-        ]
-        lines += [f"| {r['views_after']} | {r['joint_s']:.3f} | {r['incremental_s']:.3f} |" for r in add_rows]
     if train_row:
         lines += [
             "",
@@ -247,20 +307,14 @@ def write_report(
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     v = [r["views"] for r in rows]
-    for st in (
-        "reference_view",
-        "network",
-        "align_views",
-        "consistency_filter",
-        "merge",
-        "mesh",
-        "load_images",
-        "write_gaussians",
-    ):
+    for st in ("reference_view", "network", "merge", "mesh", "load_images", "write_gaussians"):
         pts = [(r["views"], r[st]) for r in rows if r.get(st) is not None]
-        if pts:  # stages that do not run at one view (reference view, registration) start at two
+        if pts:  # the reference view does not run at one view
             ax.plot(*zip(*pts), "o-", label=st)
-    ax.plot(v, [r["wall_s"] for r in rows], "k--", label="wall (files to PLY)")
+    ax.plot(v, [r["wall_s"] for r in rows], "k--", label="wall, pose-free")
+    ax.plot(v, [r["wall_known_s"] for r in rows], "k:", label="wall, known poses")
+    if ratios:
+        ax.plot([r["views"] for r in ratios], [r["wall_previous_s"] for r in ratios], "r--", label=f"wall, {prev}")
     ax.set_xscale("log", base=2)
     ax.set_yscale("log")
     ax.set_xlabel("input views")
@@ -283,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--train-steps", type=int, default=20)
     ap.add_argument("--out", default="docs/bench_model")
+    ap.add_argument("--previous", default=None, help="git revision to benchmark side by side (e.g. the last release)")
     args = ap.parse_args(argv)
     path = Path(args.checkpoint) if args.checkpoint else ckpt.DEFAULT_CHECKPOINT
     if path.is_file():
@@ -299,20 +354,21 @@ def main(argv: list[str] | None = None) -> int:
         "input_size": args.input_size,
         "repeats": args.repeats,
         "data": args.data,
+        "previous": args.previous,
     }
+    views = sorted(args.views)
+    previous = previous_release_rows(args.previous, views, args.input_size, args.repeats) if args.previous else []
     with tempfile.TemporaryDirectory() as td:
-        rows = bench_inference(rec, sorted(args.views), args.input_size, args.repeats, Path(td))
-        rec.reference = "first"
-        for row, first in zip(rows, bench_inference(rec, sorted(args.views), args.input_size, args.repeats, Path(td))):
-            row["wall_first_s"] = first["wall_s"]
-        rec.reference = "consensus"
-        add_rows = (
-            bench_add_views(rec.model, max(args.views), args.input_size, Path(td)) if max(args.views) > 1 else None
-        )
+        rows = bench_inference(rec, views, args.input_size, args.repeats, Path(td))
+        known = bench_inference(rec, views, args.input_size, args.repeats, Path(td), known_poses=True)
         train_row = bench_training(args.data, args.train_steps, Path(td)) if args.data else None
+    by_views = {r["views"]: r for r in previous}
+    for row, k in zip(rows, known):
+        row.update(wall_known_s=k["wall_s"], hull_fusion_known=k["hull_fusion"], mesh_known=k["mesh"])
+        row["wall_previous_s"] = by_views.get(row["views"], {}).get("wall_s")
     if train_row:
         print(json.dumps(train_row))
-    write_report(Path(args.out), rows, train_row, meta, add_rows)
+    write_report(Path(args.out), rows, train_row, meta)
     print(f"wrote {Path(args.out).with_suffix('.md')}")
     return 0
 

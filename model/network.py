@@ -19,7 +19,7 @@ Reading order (nanoGPT style, top to bottom):
    Points, normals and Gaussian rotations in view 0's frame are the own-frame ones moved by ``cam0_from_cam``
    (:func:`with_poses` recomposes them for other poses, e.g. test-time registered ones). Geometry and pose
    are separate outputs on purpose: own-frame geometry is single-view and learnable, the relative pose of
-   unposed views is the hard part and can be replaced at inference (model/reconstruction/view_alignment.py).
+   unposed views is the hard part; known poses replace it at inference (model/reconstruction/hull_fusion.py).
 6. ``num_queries`` learned 3D query tokens that cross-attend to all view tokens (and self-attend) and each
    emit ``gaussians_per_query`` Gaussians anywhere in space, placed relative to the object's anchor (the
    foreground-weighted mean of view 0's points): this is how surfaces no input view sees get Gaussians.
@@ -462,52 +462,6 @@ def compose_cam0(
     normals = torch.einsum("bvij,bvhwj->bvhwi", R, normals_own)
     q = matrix_to_quat_wxyz(R)[:, :, None, None, :].expand_as(quats_own_wxyz)
     return points, normals, quat_mul_wxyz(q, quats_own_wxyz)
-
-
-_PER_VIEW_FIELDS = (
-    "points_own",
-    "normals_own",
-    "pixel_quats_own_wxyz",
-    "confidence",
-    "fg_logit",
-    "pixel_scales",
-    "pixel_opacity",
-    "pixel_rgb",
-    "focal_frac",
-)
-
-
-def concat_views(parts: list[ReconOutput]) -> ReconOutput:
-    """One output over the views of several outputs of batch 1 (each its own reference frame): per-view
-    fields are concatenated along the view axis, the query Gaussians are the first part's, and every pose
-    is the identity (compose them with :func:`with_poses`)."""
-    first = parts[0]
-    fields = {f: torch.cat([getattr(p, f) for p in parts], 1) for f in _PER_VIEW_FIELDS}
-    v = fields["points_own"].shape[1]
-    eye = torch.eye(4, dtype=first.points_own.dtype, device=first.points_own.device).expand(1, v, 4, 4).clone()
-    return dataclasses.replace(
-        first,
-        **fields,
-        points_cam0=fields["points_own"],
-        normals_cam0=torch.cat([p.normals_own for p in parts], 1),
-        pixel_quats_wxyz=fields["pixel_quats_own_wxyz"],
-        cam0_from_cam=eye,
-    )
-
-
-def forward_views_separately(model: ReconNet, images: Tensor) -> ReconOutput:
-    """Run ``images`` [1, V, C, H, W] as V single-view inputs (one batch of V items) and join them with
-    :func:`concat_views`: each view's geometry in its own frame, the query Gaussians from view 0 alone."""
-    if images.ndim != 5 or images.shape[0] != 1:
-        raise ValueError(
-            f"model/network.py: forward_views_separately expects [1, V, C, H, W], got {tuple(images.shape)}"
-        )
-    out = model(images[0][:, None])  # [V, 1, ...]
-    parts = [
-        ReconOutput(**{f.name: getattr(out, f.name)[i : i + 1] for f in dataclasses.fields(out)})
-        for i in range(images.shape[1])
-    ]
-    return concat_views(parts)
 
 
 def with_poses(out: ReconOutput, cam0_from_cam: Tensor) -> ReconOutput:

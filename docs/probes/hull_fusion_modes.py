@@ -6,9 +6,10 @@ visual hull of the ground-truth masks sampled the same way.
 Every object's views are taken in the eval's fixed order (``evaluation.evaluate.view_order``); the
 reconstructor gets the ground-truth relative poses. Scores: F@0.05 / F@0.02 after the *strict* alignment (a
 similarity fitted on the reference view's pixels only, no ICP) and after the eval's Umeyama + ICP. The
-"hull-gt (pixel rays)" row is the visual hull of the ground-truth masks at the dataset's resolution with the
-ground-truth poses, sampled along every foreground pixel ray of every view (``hull_fusion`` in ``entry`` mode
-with exact masks): the classical oracle the model has to match.
+"hull-gt (pixel rays)" row is the visual hull of the ground-truth masks at the dataset's resolution (128 px) with
+the ground-truth poses, sampled along every foreground pixel ray of every view (``hull_fusion`` in ``entry``
+mode with exact masks): the classical oracle the model has to match. The row below it is the same hull from
+the ground-truth masks at the network's 64 px: what exact masks at the model's resolution would give.
 """
 
 from __future__ import annotations
@@ -67,11 +68,23 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=27)
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--modes", nargs="+", default=None, help="a subset of the fusion rows by name")
     args = ap.parse_args()
     torch.set_num_threads(1)
     rec = Reconstructor()
-    modes = {"carve (previous)": None, "clip": "clip", "entry": "entry"}
-    rows: dict[str, dict[int, list]] = {m: {n: [] for n in args.views} for m in [*modes, "hull-gt (pixel rays)"]}
+    HF = hull_fusion.HullFusionConfig
+    modes = {
+        "carve (previous)": None,
+        "clip": HF(mode="clip"),
+        "entry": HF(mode="entry"),
+        "blend 2": HF(mode="blend", blend_views=2.0),
+        "clip, masks x2": HF(mode="clip", mask_upsample=2),
+        "entry, masks x2": HF(mode="entry", mask_upsample=2),
+        "blend 2, masks x2": HF(mode="blend", blend_views=2.0, mask_upsample=2),
+    }
+    modes = {k: v for k, v in modes.items() if args.modes is None or k in args.modes}
+    hulls = ("hull-gt (pixel rays)", "hull-gt at the network's 64 px")
+    rows: dict[str, dict[int, list]] = {m: {n: [] for n in args.views} for m in [*modes, *hulls]}
     objs = dataset_format.list_objects(args.dataset)[: args.objects]
     for obj_dir in objs:
         meta = json.loads((obj_dir / "meta.json").read_text())
@@ -90,10 +103,7 @@ def main() -> None:
                 np.where(fg0, obj.depth_z[ids[0]], 0.0), obj.K_px[ids[0]], obj.world_from_cam[ids[0]]
             )[fg0]
             for name, mode in modes.items():
-                fused = {
-                    "fuse_into_hull": mode is not None,
-                    "hull_fusion": hull_fusion.HullFusionConfig(mode=mode or "clip"),
-                }
+                fused = {"fuse_into_hull": mode is not None, "hull_fusion": mode or hull_fusion.HullFusionConfig()}
                 result = rec.with_config(dataclasses.replace(rec.config, **fused)).reconstruct(
                     [obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given
                 )
@@ -103,9 +113,9 @@ def main() -> None:
                 pts, _ = M.sample_gaussian_points(result.gaussians, 16384, rng)
                 rows[name][n].append(score(pts, pred_corr, gt_corr, gt_pts, size))
             if n > 1:
-                hull = hull_gt_points(obj_hi, ids)
-                f = M.chamfer_fscore(hull, gt_pts, size)
-                rows["hull-gt (pixel rays)"][n].append({"strict": (f["fscore@0.05"], f["fscore@0.02"])})
+                for name, o in zip(hulls, (obj_hi, obj)):
+                    f = M.chamfer_fscore(hull_gt_points(o, ids), gt_pts, size)
+                    rows[name][n].append({"strict": (f["fscore@0.05"], f["fscore@0.02"])})
         print(obj_dir.name, flush=True)
     lines = [
         "| fusion (known poses) | "

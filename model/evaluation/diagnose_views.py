@@ -34,7 +34,7 @@ def view_rows(checkpoint: str | None, dataset: Path, views: int, max_objects: in
     from polysense.model.reconstruction.reconstruct import ReconstructConfig, Reconstructor
     from polysense.model.training.data import FIXED_BACKGROUND_RGB, DataConfig, load_object
 
-    rec = Reconstructor(ReconstructConfig(checkpoint=checkpoint, align_views=False, reference="first"))
+    rec = Reconstructor(ReconstructConfig(checkpoint=checkpoint, reference="first"))
     rows = []
     for d in held_out_objects(dataset, "all", max_objects):
         obj = load_object(d, DataConfig(image_size=rec.cfg.image_size))

@@ -3,7 +3,7 @@
     polysense eval --dataset DATA --checkpoint CKPT --out OUT [--view-counts 1 2 4 8] [--split val]
 
 Every reconstruction setting is a flag of the nested :class:`ReconstructConfig` (``--checkpoint``,
-``--reference``, ``--consistency-footprints``, ``--align.max-silhouette-cost``, ``--mesh.resolution``, ...),
+``--reference``, ``--hull-fusion.mode``, ``--mesh.resolution``, ...),
 the same flags as ``polysense reconstruct``.
 
 For every held-out object (``polysense.model.training.data.split_of`` == split) and every view count n, the first n
@@ -19,7 +19,7 @@ the RGB files, and scored with the protocol of :mod:`polysense.model.evaluation.
   (``result.gaussians``), pixel-aligned Gaussians (``result.pixel_gaussians``: every pixel + query Gaussian,
   pruned at opacity 0.02 as the unmerged PLY is) and the TSDF mesh of the predicted depth completed by virtual
   views of the merged Gaussians (:func:`polysense.model.reconstruction.reconstruct.result_mesh`, as ``reconstruct`` writes it:
-  with registered poses only the reference view's depth, see ``Result.mesh_views``);
+  pose-free only the reference view's depth, see ``Result.mesh_views``);
 * the strict score of the same three outputs (``<output>_strict``): the same correspondences' Umeyama similarity
   alone, no ICP (:mod:`polysense.model.evaluation.strict_score`'s rule), so a wrong pose or shape is not aligned
   away; ``polysense compare`` reports it for every method;
@@ -73,11 +73,8 @@ class EvalConfig:
     """Points sampled from each prediction and from the GT mesh."""
     seed: int = 0
     """Seed of the view permutations and point sampling."""
-    mesh_registered_views: bool = False
-    """Fuse the depth of every registered view into the mesh, not only the reference view's
-    (``Result.mesh_views``; with given poses every view is fused anyway)."""
     oracle_poses: bool = False
-    """Give the reconstructor the ground-truth relative poses (instead of registering the views): an upper
+    """Give the reconstructor the ground-truth relative poses (known-pose mode, hull fusion): an upper
     bound that separates what the per-view geometry and the fusion can do from pose estimation."""
     reconstruct: Annotated[ReconstructConfig, tyro.conf.arg(name="", prefix_name=False)] = ReconstructConfig()
     """The reconstruction's settings (its flags unprefixed: ``--checkpoint``, ``--reference``, ...); its
@@ -158,7 +155,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         pixel = result.pixel_gaussians.index(result.pixel_gaussians.opacities >= 0.02)
         t0 = time.perf_counter()
         try:
-            pred_mesh = result_mesh(result, cfg.reconstruct.mesh, cfg.mesh_registered_views)
+            pred_mesh = result_mesh(result, cfg.reconstruct.mesh)
         except ValueError as exc:  # e.g. no predicted foreground: score the mesh as missing, keep going
             pred_mesh, rec_out["mesh_error"] = None, str(exc)
         t_mesh = time.perf_counter() - t0

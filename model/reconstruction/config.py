@@ -19,7 +19,6 @@ from typing import Any, Literal
 from polysense.model.reconstruction.hull_fusion import HullFusionConfig
 from polysense.model.reconstruction.mesh_extract import MeshConfig
 from polysense.model.reconstruction.reference_view import ReferenceConfig
-from polysense.model.reconstruction.view_alignment import AlignConfig
 
 OutputKind = Literal["gaussians", "mesh", "cameras"]
 OUTPUT_KINDS: tuple[OutputKind, ...] = ("gaussians", "mesh", "cameras")
@@ -40,33 +39,20 @@ class ReconstructConfig:
     reference: Literal["consensus", "first"] = "consensus"
     """Output frame (joint path without given poses): "consensus" picks the view whose single-view reconstruction
     is the most self-consistent, closest to the other views' and to that of its own mirrored image
-    (model/reconstruction/reference_view.py); "first" keeps the first input. With given poses, with one view and
-    in the incremental mode it is always the first."""
-    align_views: bool = True
-    """Re-estimate views 1..V-1's poses by registering their own-frame points (model/reconstruction/view_alignment.py)."""
-    consistency_footprints: float = 1.0
-    """Before merging, drop Gaussians of views >= 1 farther than this many footprints from view 0's and the
-    query Gaussians (merge.consistency_filter; 0 disables). Applies to registered (estimated) poses only: with
-    given poses the silhouette carving does this job better (measured, docs/model_training.md). 1.0 chosen on
-    data/eval: F@0.05 at 1/2/4/8 views 0.656/0.650/0.656/0.652 and 1.55x the 1-view count at 8 views, against
-    0.656/0.644/0.650/0.641 and 2.19x at 2.0 (0.5: 0.656/0.652/0.654/0.656, 1.23x, but mesh F@0.05 at 8 views
-    0.464 against 0.474 at 1.0 and 0.494 at 2.0)."""
+    (model/reconstruction/reference_view.py); "first" keeps the first input. With given poses and with one view
+    it is always the first. Without given poses the output is built from the reference view and the query
+    Gaussians: the other views shape it through the network's cross-view attention and the choice of the
+    reference, but are not placed (the network's relative pose is not usable, and test-time registration was
+    measured to cost F-score and time: docs/probes/pose_free_without_registration.py)."""
     carve_dilate_px: int | None = 2
     """Multi-view silhouette carving before merging, with given poses only (model/reconstruction/silhouette.py):
     Gaussians that project onto the predicted background of another view, its mask grown by this many pixels,
-    are dropped; so are views that registration could not place (``trusted`` False). None disables both. With
+    are dropped. None disables it. With
     ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
-    docs/fusion_sweep.sh); with registered poses it lowered it (misregistered views carve away true surface)."""
+    docs/fusion_sweep.sh). Used only when ``fuse_into_hull`` is off."""
     fuse_into_hull: bool = True
     """With given poses and two or more views, move each view's point map into the visual hull of the other
     views' predicted masks (``hull_fusion``) instead of carving by it; False restores the silhouette carving."""
-    incremental: bool = False
-    """Views run through the network one at a time (each a single-view input; view 0's pass gives the query
-    Gaussians), so ``add_views`` costs only the new views: network, registration of the new views against view
-    0, the queries and the views placed so far, the consistency filter, and an
-    :class:`~polysense.model.reconstruction.merge.IncrementalMerger` update. The joint default lets views attend
-    to each other: measured +0.005 F@0.05 at 8 views on data/test (0.674 against 0.669), at the cost of
-    rerunning every view on each call. Registered poses only (given poses need the joint path)."""
     outputs: tuple[OutputKind, ...] = OUTPUT_KINDS
     """Files :func:`reconstruct_files` writes: any of gaussians (gaussians.ply), mesh (mesh.glb / mesh.ply),
     cameras (cameras.json); report.json always."""
@@ -77,8 +63,6 @@ class ReconstructConfig:
     """Factor on the given poses' translations: 1 when they are in the dataset's units (normalized objects,
     largest side 1: the model predicts at that scale), a number for other units, or "auto" (fitted to the
     predicted silhouettes; measured to cost F-score, see model/reconstruction/known_poses.py)."""
-    align: AlignConfig = AlignConfig()
-    """Registration settings (model/reconstruction/view_alignment.py)."""
     reference_view: ReferenceConfig = ReferenceConfig()
     """Reference-view choice settings (model/reconstruction/reference_view.py)."""
     hull_fusion: HullFusionConfig = HullFusionConfig()
@@ -103,8 +87,6 @@ class ReconstructConfig:
             bad.append(f"pose_scale must be 'auto' or a positive number, got {self.pose_scale!r}")
         if self.max_gaussians is not None and self.max_gaussians < 1:
             bad.append(f"max_gaussians must be positive or None, got {self.max_gaussians}")
-        if not self.consistency_footprints >= 0:
-            bad.append(f"consistency_footprints must be >= 0, got {self.consistency_footprints}")
         if self.carve_dilate_px is not None and self.carve_dilate_px < 0:
             bad.append(f"carve_dilate_px must be >= 0 or None, got {self.carve_dilate_px}")
         if bad:

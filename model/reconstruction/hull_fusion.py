@@ -10,6 +10,11 @@ silhouette rim and tightens with every added view. Fusion keeps the better of th
   back onto it, one behind the hull's far side forward onto it; inside, the network's relief stands.
 * ``entry``: distance = entry, the hull surface itself (a visual hull sampled at the views' pixels).
 * ``max``: distance = max(predicted, entry); only the near bound.
+* ``blend``: entry + w (clip - entry) with w = min(1, ``blend_views`` / (V - 1)) for V voting views: the
+  hull tightens with views, so the network's relief counts less the more silhouettes bound the ray.
+
+The masks can be taken at ``mask_upsample`` x the network's resolution (its foreground probability resampled
+bilinearly, then thresholded), which places the silhouette rims to a fraction of a network pixel.
 
 A Gaussian whose ray never enters the hull is dropped, as is a query Gaussian outside it. The measurement
 that chose the default is ``docs/probes/hull_fusion_modes.py`` (README of docs/probes).
@@ -28,7 +33,7 @@ import numpy as np
 from polysense.core import frames
 from polysense.model.reconstruction.silhouette import inside_silhouette_many
 
-FusionMode = Literal["clip", "entry", "max"]
+FusionMode = Literal["clip", "entry", "max", "blend"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,13 +41,33 @@ class HullFusionConfig:
     """How each pixel ray is searched for its interval inside the visual hull."""
 
     mode: FusionMode = "clip"
-    """clip: clip(predicted, entry, exit); entry: the hull surface; max: max(predicted, entry)."""
+    """clip: clip(predicted, entry, exit); entry: the hull surface; max: max(predicted, entry); blend: see above."""
+    blend_views: float = 2.0
+    """``blend``: the weight of the network's distance is min(1, blend_views / (V - 1))."""
+    mask_upsample: int = 1
+    """Masks at this multiple of the network's resolution (:func:`fusion_masks`)."""
     samples: int = 48
     """Samples per ray between ``near_frac`` and ``far_frac`` x the predicted distance (then bisection)."""
     near_frac: float = 0.5
     far_frac: float = 1.6
     refine_steps: int = 5
     """Bisection steps on the entry and the exit (each halves the sample spacing)."""
+
+
+def fusion_masks(
+    fg_prob: np.ndarray, K_px: np.ndarray, cfg: HullFusionConfig = HullFusionConfig(), threshold: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Masks [V, uH, uW] bool and their intrinsics [V,3,3] from foreground probabilities [V,H,W] on the grid of
+    ``K_px``, resampled ``cfg.mask_upsample`` times finer (bilinear, pixel centres at +0.5) and thresholded."""
+    u = int(cfg.mask_upsample)
+    if u <= 1:
+        return np.asarray(fg_prob) > threshold, np.asarray(K_px, np.float64)
+    from scipy import ndimage
+
+    prob = np.stack(
+        [ndimage.zoom(np.asarray(p, np.float64), u, order=1, mode="nearest", grid_mode=True) for p in fg_prob]
+    )
+    return prob > threshold, np.diag([u, u, 1.0]) @ np.asarray(K_px, np.float64)
 
 
 def _inside_all(
@@ -145,8 +170,11 @@ def fuse_into_hull(
         t_new = entry
     elif cfg.mode == "max":
         t_new = np.maximum(t_pred, entry)
+    elif cfg.mode == "blend":
+        w = min(1.0, cfg.blend_views / max(len(fg) - 1, 1))
+        t_new = entry + w * (np.clip(t_pred, entry, exit_) - entry)
     else:
-        raise ValueError(f"hull_fusion: unknown mode {cfg.mode!r} (clip, entry or max)")
+        raise ValueError(f"hull_fusion: unknown mode {cfg.mode!r} (clip, entry, max or blend)")
     out[pix[hit]] = origins[hit] + t_new[hit, None] * dirs[hit]
     ratio[pix[hit]] = t_new[hit] / np.maximum(t_pred[hit], 1e-12)
     keep[pix[~hit]] = False

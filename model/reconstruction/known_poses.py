@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from polysense.core import dataset_format, frames
-from polysense.model.reconstruction.view_alignment import silhouette_cost
+from polysense.model.reconstruction.silhouette import silhouette_cost
 
 
 def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
@@ -82,7 +82,7 @@ def scale_translations(cam0_from_cam: np.ndarray, scale: float) -> np.ndarray:
 def silhouette_disagreement(
     cam0_from_cam: np.ndarray, points_own: list[np.ndarray], reference: np.ndarray, K_px: np.ndarray, masks: np.ndarray
 ) -> float:
-    """Mean over views i >= 1 of the registration's silhouette cost (view_alignment.silhouette_cost): the fraction
+    """Mean over views i >= 1 of the two-view silhouette cost (silhouette.silhouette_cost): the fraction
     of view i's points [N_i,3] (own frame) outside view 0's silhouette, and of ``reference`` [M,3] (view 0's
     frame: its points and the query Gaussians) outside view i's."""
     costs = [

@@ -7,7 +7,7 @@ frame, the model's world); cell edges below are in that frame's units.
 Algorithm (a footprint-adaptive, detail-adaptive multi-level hash grid)
     1. **Prune** Gaussians with opacity < ``min_opacity``, confidence < ``min_confidence`` or non-finite values.
     2. **Base level.** Cells at level ``L`` are axis-aligned cubes of edge ``2**L`` (an absolute power-of-two
-       grid, so separate calls and incremental updates agree on cell boundaries). Each Gaussian's base
+       grid, so separate calls agree on cell boundaries). Each Gaussian's base
        level is the smallest ``L`` whose edge is at least ``cell_footprints`` x its footprint (the world
        size of its source pixel, ``depth / focal``): ``L0 = ceil(log2(k * footprint))``. Query Gaussians
        (footprint 0, off the visible surface) use ``query_footprint_factor * sqrt(s1 * s2)`` of their two
@@ -36,10 +36,7 @@ Algorithm (a footprint-adaptive, detail-adaptive multi-level hash grid)
        through unchanged.
     5. **Budget** (optional): keep the ``max_count`` Gaussians with the largest confidence x opacity.
 
-Because fusion preserves the first and second moments of each group, merging an already merged set with
-new Gaussians reproduces (up to colour-variance information lost in fused Gaussians) the decisions of one
-merge of everything; :class:`IncrementalMerger` relies on that (tolerance checked in tests/model/test_merge.py:
-count within 20 %, symmetric mean-to-mean Chamfer below half the median footprint).
+Fusion preserves the first and second moments of each group.
 
 :func:`merge_gaussians` is the vectorized path (numpy grouping statistics, torch fusion); :func:`merge_gaussians_reference` is its plain-loop
 twin (numpy, dicts), compared in the tests.
@@ -550,74 +547,3 @@ def merge_gaussians_reference(g: GaussianSet, cfg: MergeConfig | None = None) ->
     if passthrough is not None and len(passthrough) > 0:
         g = GaussianSet.cat([g, passthrough])
     return apply_budget(g, cfg.max_count)
-
-
-# --- incremental views -------------------------------------------------------------------------
-
-
-class IncrementalMerger:
-    """Merge views as they arrive: ``add(g_new)`` re-merges the current merged set with the new Gaussians.
-
-    Cost per call is O(current merged count + new count), not O(all pixels so far). The result after adding
-    k views one at a time matches ``merge_gaussians(cat(all k))`` within the tolerance stated in the module
-    docstring. Callers give each new view's Gaussians their global ``view_index``.
-    """
-
-    def __init__(self, cfg: MergeConfig | None = None) -> None:
-        self.cfg = cfg or MergeConfig()
-        self._merged: GaussianSet | None = None
-        self.num_added = 0
-
-    @property
-    def merged(self) -> GaussianSet:
-        """The current merged set (empty before the first ``add``)."""
-        return self._merged if self._merged is not None else GaussianSet.empty()
-
-    def add(self, g_new: GaussianSet) -> GaussianSet:
-        """Fold new Gaussians in and return the updated merged set."""
-        base = [self._merged] if self._merged is not None else []
-        # The budget is applied to the final result only, so intermediate states never lose evidence.
-        cfg = dataclasses.replace(self.cfg, max_count=None)
-        self._merged = merge_gaussians(GaussianSet.cat(base + [g_new.detach().to("cpu")]), cfg)
-        self.num_added += 1
-        return apply_budget(self._merged, self.cfg.max_count)
-
-
-def consistency_filter(g: GaussianSet, footprints: float = 2.0, ref_min_opacity: float = 0.1) -> GaussianSet:
-    """Cross-view geometric consistency (as in multi-view depth-map fusion): keep a Gaussian of view >= 1 only
-    if it lies within ``footprints`` x its pixel footprint of the reference set (view 0's Gaussians with
-    opacity >= ``ref_min_opacity`` and the query Gaussians). Views whose predicted pose or depth disagrees
-    with the reference then add nothing instead of misplaced surface. ``footprints <= 0`` disables it."""
-    if footprints <= 0 or len(g) == 0:
-        return g
-    from scipy.spatial import cKDTree
-
-    ref = (g.view_index <= 0) & (g.opacities >= ref_min_opacity)
-    if int(ref.sum()) == 0:
-        return g
-    cand = (g.view_index > 0).cpu()
-    keep = ~cand
-    if bool(cand.any()):  # only views >= 1 are tested; the search stops at the largest tolerance
-        tol = (footprints * g.footprint.clamp_min(1e-6).double().cpu())[cand].numpy()
-        tree = cKDTree(g.means[ref].double().cpu().numpy(), balanced_tree=False, compact_nodes=False)
-        dist, _ = tree.query(g.means.double().cpu()[cand].numpy(), distance_upper_bound=float(tol.max()))
-        keep[cand] = torch.from_numpy(dist < tol)
-    return g.index(keep.to(g.means.device))
-
-
-def consistency_filter_reference(g: GaussianSet, footprints: float = 2.0, ref_min_opacity: float = 0.1) -> GaussianSet:
-    """Slow twin of :func:`consistency_filter` (brute-force distances, one Gaussian at a time)."""
-    if footprints <= 0 or len(g) == 0:
-        return g
-    ref_idx = [i for i in range(len(g)) if int(g.view_index[i]) <= 0 and float(g.opacities[i]) >= ref_min_opacity]
-    if not ref_idx:
-        return g
-    ref = g.means[ref_idx].double()
-    keep = []
-    for i in range(len(g)):
-        if int(g.view_index[i]) <= 0:
-            keep.append(True)
-            continue
-        d = float((ref - g.means[i].double()).norm(dim=1).min())
-        keep.append(d < footprints * max(float(g.footprint[i]), 1e-6))
-    return g.index(torch.tensor(keep, dtype=torch.bool))

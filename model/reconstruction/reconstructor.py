@@ -1,16 +1,19 @@
 """The :class:`Reconstructor`: images -> Gaussians (merged and pixel-aligned), cameras and per-view maps.
 
-Stages of :meth:`Reconstructor.add_views`: with two or more views and no given poses, the reference view
-(model/reconstruction/reference_view.py: every view reconstructed alone and mirrored, the most self-consistent
-one becomes the output frame and the network's first view) -> network (own-frame geometry per view, poses,
-queries) -> poses of the other views by test-time registration (model/reconstruction/view_alignment.py;
-skipped when ``cam0_from_cam`` is given) -> views registration could not place are left out of merging and the
-mesh -> with given poses, hull fusion (model/reconstruction/hull_fusion.py) or silhouette carving
-(model/reconstruction/silhouette.py); with registered poses, the cross-view consistency filter
-(merge.consistency_filter) -> merging (model/reconstruction/merge.py). The network sees the views in its own
-order (the reference first); the result is put back in input order once, at the end
-(:meth:`Reconstructor._in_input_order`). ``ReconstructConfig(incremental=True)`` runs each view through the
-network alone, so ``add_views`` processes only the new views. Every setting is a field of
+Stages of :meth:`Reconstructor.add_views`:
+
+1. without given poses and with two or more views, the reference view (model/reconstruction/reference_view.py:
+   every view reconstructed alone and mirrored; the most self-consistent one becomes the output frame and the
+   network's first view);
+2. the network (own-frame geometry per view, poses, query Gaussians), all views jointly;
+3. with given poses (``cam0_from_cam``), every view placed by them and fused into the visual hull of the
+   others' predicted masks (model/reconstruction/hull_fusion.py); without, the reference view and the query
+   Gaussians alone make the output (the other views are *not placed*: the network's relative pose is not
+   usable, and test-time registration cost F-score and time, docs/probes/pose_free_without_registration.py);
+4. merging (model/reconstruction/merge.py).
+
+The network sees the views in its own order (the reference first); the result is put back in input order once,
+at the end (:meth:`Reconstructor._in_input_order`). Every setting is a field of
 :class:`~polysense.model.reconstruction.config.ReconstructConfig`.
 """
 
@@ -32,14 +35,12 @@ from polysense.model.network import (
     ModelConfig,
     ReconNet,
     ReconOutput,
-    concat_views,
-    forward_views_separately,
     pixel_gaussian_set,
     with_poses,
 )
 from polysense.model.reconstruction import known_poses
 from polysense.model.reconstruction.config import ReconstructConfig
-from polysense.model.reconstruction.hull_fusion import fuse_into_hull
+from polysense.model.reconstruction.hull_fusion import fuse_into_hull, fusion_masks
 from polysense.model.reconstruction.result import Result
 from polysense.model.reconstruction.views import ImageInput, PreparedView, prepare_view
 
@@ -69,9 +70,6 @@ class Reconstructor:
         self.reference_info: dict = {}
         """The last choice (report.json's ``reference``): the chosen input view and, per view, its foreground
         pixels, mean shape distance to the other candidates and mirror distance (None: not a candidate)."""
-        self._own: ReconOutput | None = None  # incremental state: own-frame outputs of all views so far
-        self._poses: np.ndarray | None = None
-        self._merger = None
         self.alignment_info: list[dict] = []
         """Per input view (input order): how it was placed (method, score, silhouette cost, trusted)."""
         self.views: list[PreparedView] = []
@@ -104,7 +102,6 @@ class Reconstructor:
         if len(images) == 0:
             raise ValueError("model/reconstruction/reconstruct.py: reconstruct needs at least one image")
         self.views = []
-        self._own = self._poses = self._merger = None
         return self.add_views(images, progress, cam0_from_cam, pose_scale)
 
     def add_views(
@@ -117,8 +114,7 @@ class Reconstructor:
         """Add views and return the updated reconstruction (view 0 stays the reference frame).
 
         The network attends jointly over all views, so it reruns on every view so far; merging then runs on
-        the new pixel set. (Hook for incremental merging: see polysense.model.reconstruction.merge.IncrementalMerger.)
-        ``cam0_from_cam``: known poses of *all* views so far (see :meth:`reconstruct`).
+        the new pixel set. ``cam0_from_cam``: known poses of *all* views so far (see :meth:`reconstruct`).
         """
         progress = progress or (lambda stage, frac: None)
         timings: dict[str, float] = {}
@@ -129,13 +125,6 @@ class Reconstructor:
             self.views.append(prepare_view(img, self.cfg.image_size, start + i))
             progress("load_images", (i + 1) / len(images))
         timings["load_images"] = time.perf_counter() - t0
-        if self.config.incremental:
-            if cam0_from_cam is not None:
-                raise ValueError(
-                    "model/reconstruction/reconstruct.py: incremental=True registers the views; give known poses "
-                    "to a Reconstructor with incremental=False"
-                )
-            return self._add_incremental(start, progress, timings)
 
         order = np.arange(len(self.views))
         self.reference_info = {}
@@ -164,12 +153,7 @@ class Reconstructor:
         cand = rv.candidate_views(np.asarray(fg_px), cfg)
 
         def merged(b: int) -> GaussianSet:
-            g, _ = self._merge(
-                pixel_gaussian_set(single, b).detach().to("cpu"),
-                lambda s, f: None,
-                self.config.consistency_footprints,
-                {},
-            )
+            g, _ = self._merge(pixel_gaussian_set(single, b).detach().to("cpu"), lambda s, f: None, {})
             return g
 
         clouds, mirror = [], []
@@ -238,12 +222,8 @@ class Reconstructor:
                 }
                 for i in range(v)
             ]
-        elif self.config.align_views and v > 1:
-            t0 = time.perf_counter()
-            progress("align_views", 0.0)
-            out, info = _realign_views(out, self.config.align)
-            timings["align_views"] = time.perf_counter() - t0
-            progress("align_views", 1.0)
+        elif v > 1:  # pose-free: the reference view (network row 0) and the queries make the output
+            info = [{"view": i, "method": "reference" if i == 0 else "not placed", "trusted": i == 0} for i in range(v)]
         trusted = _trusted(info, v)
 
         fuse = cam0_from_cam is not None and v > 1 and self.config.fuse_into_hull
@@ -264,8 +244,7 @@ class Reconstructor:
             carving = v > 1 and self.config.carve_dilate_px is not None and given
             carved = self._carve(usable, out, trusted) if carving else usable
         timings["carve"] = time.perf_counter() - t0
-        consistency = 0.0 if given else self.config.consistency_footprints
-        gaussians, merged = self._merge(carved, progress, consistency, timings)
+        gaussians, merged = self._merge(carved, progress, timings)
         result = self._result(out, views, trusted, gaussians, pixel_set, merged, timings, given)
         return result, info
 
@@ -274,74 +253,6 @@ class Reconstructor:
         if self.cfg.in_channels > 3:
             x = torch.cat([x, torch.zeros(1, x.shape[1], self.cfg.in_channels - 3, *x.shape[3:])], 2)
         return x.to(self.device)
-
-    def _add_incremental(self, start: int, progress: Progress, timings: dict[str, float]) -> Result:
-        """:meth:`add_views` with ``incremental``: only views ``start ..`` go through the network and the
-        registration; their Gaussians are filtered against view 0 + queries and folded into the merged set."""
-        from polysense.model.reconstruction.merge import (
-            IncrementalMerger,
-            MergeConfig,
-            consistency_filter,
-            prune_gaussians,
-        )
-
-        t0 = time.perf_counter()
-        progress("network", 0.0)
-        with torch.inference_mode():
-            new = forward_views_separately(self.model, self._network_input(self.views[start:]))
-        own = new if self._own is None else concat_views([self._own, new])
-        self._own = own
-        timings["network"] = time.perf_counter() - t0
-        progress("network", 1.0)
-        v = len(self.views)
-        t0 = time.perf_counter()
-        if (
-            v > 1 and self.config.align_views
-        ):  # own's poses are the identity (concat_views): the network-pose hypothesis
-            prev = self._poses if self._poses is not None else np.repeat(np.eye(4)[None], v, 0)
-            out, info = _realign_views(
-                own,
-                self.config.align,
-                start=max(start, 1),
-                fixed_poses=prev,
-                fixed_trusted=_trusted(self.alignment_info, v),
-                view_seed=0,
-            )
-        else:
-            out, info = own, [{"view": i, "method": "identity", "trusted": i == 0} for i in range(v)]
-        self._poses = out.cam0_from_cam[0].double().cpu().numpy()
-        old = {rec["view"]: rec for rec in self.alignment_info}
-        self.alignment_info = [old[r["view"]] if r.get("method") == "fixed" and r["view"] in old else r for r in info]
-        timings["align_views"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            pixel_set = pixel_gaussian_set(out, 0).detach().to("cpu")
-        timings["pixel_set"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        vi = pixel_set.view_index
-        trusted = _trusted(self.alignment_info, v)
-        if not self.config.merge:  # the unmerged output of every view so far, as the joint path writes it
-            gaussians, _ = self._merge(_trusted_only(pixel_set, trusted), progress, 0.0, timings)
-            return self._result(out, self.views, trusted, gaussians, pixel_set, False, timings)
-        progress("merge", 0.0)
-        mcfg = MergeConfig(max_count=self.config.max_gaussians)
-        footprints = self.config.consistency_footprints
-        is_new = (vi >= start) | ((vi < 0) & (start == 0))  # queries arrive with view 0
-        fresh = prune_gaussians(_trusted_only(pixel_set.index(is_new), trusted), mcfg)
-        if start > 0 and footprints > 0:  # against view 0 + queries, as in the joint path
-            ref = prune_gaussians(pixel_set.index(vi <= 0), mcfg)
-            both = consistency_filter(GaussianSet.cat([ref, fresh]), footprints)
-            fresh = both.index(both.view_index >= start)
-        elif footprints > 0:
-            fresh = consistency_filter(fresh, footprints)
-        timings["consistency_filter"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if self._merger is None:
-            self._merger = IncrementalMerger(mcfg)
-        gaussians = self._merger.add(fresh)
-        timings["merge"] = time.perf_counter() - t0
-        progress("merge", 1.0)
-        return self._result(out, self.views, trusted, gaussians, pixel_set, True, timings)
 
     def _result(
         self,
@@ -423,9 +334,9 @@ class Reconstructor:
         )
         src = np.concatenate([src, np.full(out.query_means.shape[1], -1)])
         T = out.cam0_from_cam[0].double().cpu().numpy()[views]
-        _, keep, ratio = fuse_into_hull(
-            means, src, T, model_intrinsics(out)[views], fg_all[views], self.config.hull_fusion
-        )
+        cfg = self.config.hull_fusion
+        fg, K = fusion_masks(out.fg_prob[0].float().cpu().numpy()[views], model_intrinsics(out)[views], cfg)
+        _, keep, ratio = fuse_into_hull(means, src, T, K, fg, cfg)
         r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
         fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
         return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
@@ -453,11 +364,8 @@ class Reconstructor:
         )
         return g.index(torch.from_numpy(keep))
 
-    def _merge(
-        self, pixel_set: GaussianSet, progress: Progress, consistency_footprints: float, timings: dict[str, float]
-    ) -> tuple[GaussianSet, bool]:
-        """Prune + consistency filter (``timings["consistency_filter"]``), then merging (``timings["merge"]``);
-        with merging off or unavailable, the pruned pixel-aligned set (all of it in ``timings["merge"]``)."""
+    def _merge(self, pixel_set: GaussianSet, progress: Progress, timings: dict[str, float]) -> tuple[GaussianSet, bool]:
+        """Prune + merge (``timings["merge"]``); with merging off or unavailable, the pruned pixel-aligned set."""
         t0 = time.perf_counter()
         progress("merge", 0.0)
         try:
@@ -465,16 +373,10 @@ class Reconstructor:
         except ImportError:
             merge_gaussians = None
         if self.config.merge and merge_gaussians is not None:
-            from polysense.model.reconstruction.merge import consistency_filter, prune_gaussians
+            from polysense.model.reconstruction.merge import prune_gaussians
 
             mcfg = MergeConfig(max_count=self.config.max_gaussians)
-            pruned = prune_gaussians(
-                pixel_set, mcfg
-            )  # transparent background pixels first: the filter's kd-tree is the cost
-            consistent = consistency_filter(pruned, consistency_footprints) if consistency_footprints > 0 else pruned
-            timings["consistency_filter"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            g = merge_gaussians(consistent, mcfg)
+            g = merge_gaussians(prune_gaussians(pixel_set, mcfg), mcfg)
             timings["merge"] = time.perf_counter() - t0
             progress("merge", 1.0)
             return g, True
@@ -499,7 +401,7 @@ def _trusted(info: list[dict], v: int) -> np.ndarray:
 
 
 def _trusted_only(g: GaussianSet, trusted: np.ndarray) -> GaussianSet:
-    """``g`` without the Gaussians of views registration could not place (query Gaussians stay)."""
+    """``g`` without the Gaussians of views that are not placed (query Gaussians stay)."""
     keep = torch.from_numpy(trusted)
     vi = g.view_index
     return g.index((vi < 0) | keep[vi.clamp_min(0)])
@@ -512,44 +414,21 @@ def _relabel_views(g: GaussianSet, order: np.ndarray) -> GaussianSet:
     return dataclasses.replace(g, view_index=torch.where(vi >= 0, lut[vi.clamp_min(0)], vi))
 
 
-def _realign_views(out: ReconOutput, cfg=None, **incremental) -> tuple[ReconOutput, list[dict]]:
-    """Replace the network's poses of views 1..V-1 by registered ones (the own-frame geometry moves along).
-    ``incremental``: align_views's start / fixed_poses / fixed_trusted / view_seed (the incremental mode)."""
-    from polysense.model.reconstruction.view_alignment import AlignConfig, align_views
-
-    T_pred = out.cam0_from_cam[0].double().cpu().numpy()  # [V, 4, 4]
-    own = out.points_own[0].double().cpu().numpy()  # [V, H, W, 3]
-    cfg = cfg or AlignConfig()
-    q_keep = out.query_opacity[0].cpu().numpy() >= cfg.query_min_opacity
-    T_new, info = align_views(
-        own,
-        out.fg_prob[0].cpu().numpy(),
-        T_pred,
-        out.query_means[0].double().cpu().numpy()[q_keep],
-        cfg=cfg,
-        K_px=model_intrinsics(out),
-        **incremental,
-    )
-    return with_poses(out, torch.from_numpy(T_new)[None]), info
-
-
 def _pose_scale(out: ReconOutput, cam0_from_cam: np.ndarray) -> tuple[float, float]:
     """Fitted translation scale of given poses (known_poses.fit_translation_scale on the predicted foreground
-    points, view 0's points + the query Gaussians as its reference, masks grown by 1 px as in registration)."""
+    points, view 0's points + the query Gaussians with opacity >= 0.1 as its reference, masks grown by 1 px)."""
     from polysense.model.reconstruction.silhouette import dilate_masks
-    from polysense.model.reconstruction.view_alignment import AlignConfig
 
-    acfg = AlignConfig()
     own = out.points_own[0].double().cpu().numpy()
-    fg = out.fg_prob[0].cpu().numpy() > acfg.fg_threshold
-    q_keep = out.query_opacity[0].cpu().numpy() >= acfg.query_min_opacity
+    fg = out.fg_prob[0].cpu().numpy() > 0.5
+    q_keep = out.query_opacity[0].cpu().numpy() >= 0.1
     reference = np.concatenate([own[0][fg[0]], out.query_means[0].double().cpu().numpy()[q_keep]])
     return known_poses.fit_translation_scale(
         cam0_from_cam,
         [own[i][fg[i]] for i in range(len(own))],
         reference,
         model_intrinsics(out),
-        dilate_masks(fg, acfg.silhouette_dilate_px),
+        dilate_masks(fg, 1),
     )
 
 

@@ -39,25 +39,20 @@ class Result:
         """Input index of the view whose camera frame is the output frame."""
         return 0 if self.input_order is None else int(self.input_order[0])
 
-    def mesh_views(self, registered: bool = False) -> np.ndarray:
-        """[V] bool: the views whose depth :func:`result_mesh` fuses. With given poses every placed view; with
-        registered (estimated) poses only the reference view, unless ``registered``: a misplaced view's depth
-        both adds a wrong surface and carves free space through the right one, while the merged Gaussians
-        (fused into the mesh as the completion) have already kept only what agrees with the reference view."""
-        keep = self.view_trusted.copy()
-        if not (self.poses_given or registered):
-            keep &= np.arange(len(keep)) == self.reference_view
-        return keep
+    def mesh_views(self) -> np.ndarray:
+        """[V] bool: the views whose depth :func:`result_mesh` fuses: the placed ones (with given poses every
+        view, pose-free the reference view alone)."""
+        return self.view_trusted.copy()
 
 
-def result_mesh(result: Result, cfg=None, registered_views: bool = False):
+def result_mesh(result: Result, cfg=None):
     """The mesh of a reconstruction (reference frame): TSDF fusion of :meth:`Result.mesh_views`' depth, then the
     merged Gaussians rendered from virtual views around the object as the completion
     (:func:`polysense.model.reconstruction.mesh_extract.extract_mesh`; ``cfg`` a MeshConfig). Raises ValueError when no
     foreground was predicted."""
     from polysense.model.reconstruction.mesh_extract import extract_mesh
 
-    t = result.mesh_views(registered_views)
+    t = result.mesh_views()
     return extract_mesh(
         result.depth_z[t],
         result.K_model_px[t],

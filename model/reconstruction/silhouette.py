@@ -1,12 +1,13 @@
 """Silhouette consistency: do 3D points (view 0's frame) project inside the predicted foreground of posed views?
 
 An object lies inside the visual cone of every view's silhouette, so a point that projects onto predicted
-background in some view is either a floater or sits in a misregistered view. Two users:
+background in some view is either a floater or sits in a misplaced view. Users:
 
-* :mod:`polysense.model.reconstruction.view_alignment` scores pose hypotheses by how much of the reference cloud (the
-  completed object of view 0) falls outside view i's silhouette and vice versa: a cue that needs no surface
-  overlap between the views (opposite views share no visible surface, but their silhouettes still constrain
-  each other);
+* :func:`silhouette_cost` scores a relative pose by how much of view 0's cloud falls outside view i's
+  silhouette and vice versa (model/reconstruction/known_poses.py fits the unit of given poses with it): a cue
+  that needs no surface overlap between the views;
+* :mod:`polysense.model.reconstruction.hull_fusion` searches each pixel ray for its interval inside the other
+  views' silhouettes;
 * :func:`silhouette_keep` is the multi-view carving step before merging: Gaussians outside the (slightly
   dilated) silhouette of any view are dropped, so every added view can only tighten the shape.
 
@@ -117,3 +118,19 @@ def silhouette_keep(
         inside = inside_silhouette(points_cam0, cam0_from_cam[k], K_px[k], grown[k])
         outside += (~inside) & (source_view != k)
     return outside <= max_outside_views
+
+
+def silhouette_cost(
+    T: np.ndarray,
+    src: np.ndarray,
+    ref: np.ndarray,
+    K_i: np.ndarray,
+    K_0: np.ndarray,
+    fg_i: np.ndarray,
+    fg_0: np.ndarray,
+) -> float:
+    """Mean of: the fraction of ``ref`` (view 0 frame) outside view i's silhouette when view i sits at
+    ``T`` (cam0_from_cam_i), and the fraction of ``src`` (view i frame) outside view 0's silhouette."""
+    out_i = 1.0 - inside_silhouette(ref, T, K_i, fg_i).mean()
+    out_0 = 1.0 - inside_silhouette(frames.transform_points(T, src), np.eye(4), K_0, fg_0).mean()
+    return 0.5 * float(out_i + out_0)

@@ -14,7 +14,6 @@ from polysense.core import frames
 from polysense.model.evaluation import metrics as M
 from polysense.model.gaussians import GaussianSet
 from polysense.model.reconstruction.merge import (
-    IncrementalMerger,
     MergeConfig,
     apply_budget,
     merge_gaussians,
@@ -244,59 +243,12 @@ def test_prune_and_budget():
     assert len(apply_budget(g, None)) == n
 
 
-@pytest.mark.parametrize("name", ["cube", "bumpy"])
-def test_incremental_matches_batch(scenes, name):
-    """Stated tolerance: count within 20 %, symmetric mean-to-mean Chamfer < 0.5 x median footprint. Measured:
-    cube 352 one view at a time against 426 at once (the merged set carries its smallest view index, so the
-    cross-view rule sees two views where the batch sees eight; 410 against 461 without that rule), bumpy
-    1042 against 1087."""
-    _, views, _, _ = scenes[name]
-    batch = merge_gaussians(B.pixel_gaussians_from_views(views))
-    inc = IncrementalMerger()
-    for i in range(8):
-        out = inc.add(B.pixel_gaussians_from_views(views, [i]))
-    assert inc.num_added == 8
-    assert abs(len(out) - len(batch)) <= 0.2 * len(batch), (len(out), len(batch))
-    fp = float(B.pixel_gaussians_from_views(views).footprint.median())
-    assert M.chamfer_distance(out.means.numpy(), batch.means.numpy()) < 0.5 * fp
-
-
 def test_empty_and_config_errors():
     assert len(merge_gaussians(GaussianSet.empty())) == 0
     with pytest.raises(ValueError, match="merge.py"):
         MergeConfig(cell_footprints=0)
     with pytest.raises(ValueError, match="merge.py"):
         MergeConfig(max_count=-1)
-
-
-def test_consistency_filter_matches_reference_and_drops_misplaced_views():
-    import torch
-
-    from polysense.model.gaussians import GaussianSet
-    from polysense.model.reconstruction.merge import consistency_filter, consistency_filter_reference
-
-    gen = torch.Generator().manual_seed(0)
-    n = 300
-    base = torch.rand(n, 3, generator=gen)
-    view = torch.cat([torch.zeros(n // 3), torch.ones(n // 3), 2 * torch.ones(n - 2 * (n // 3))]).long()
-    means = base.clone()
-    means[view == 1] = means[view == 0][: int((view == 1).sum())] + 0.001  # agrees with view 0
-    means[view == 2] += 5.0  # misplaced view
-    g = GaussianSet(
-        means,
-        torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-        torch.full((n, 3), 0.01),
-        torch.full((n,), 0.9),
-        torch.rand(n, 3, generator=gen),
-        torch.ones(n),
-        view,
-        torch.full((n,), 0.01),
-    )
-    fast, slow = consistency_filter(g, 2.0), consistency_filter_reference(g, 2.0)
-    assert torch.equal(fast.means, slow.means)
-    assert int((fast.view_index == 1).sum()) == int((view == 1).sum())  # consistent view kept
-    assert int((fast.view_index == 2).sum()) == 0  # misplaced view dropped
-    assert consistency_filter(g, 0.0) is g
 
 
 def test_closed_form_eigenvalues_match_eigvalsh():

@@ -15,9 +15,9 @@ from polysense.model import checkpoint as ckpt
 from polysense.model.evaluation.evaluate import EvalConfig
 from polysense.model.network import ReconNet
 from polysense.model.reconstruction.config import ReconstructConfig
+from polysense.model.reconstruction.hull_fusion import HullFusionConfig
 from polysense.model.reconstruction.mesh_extract import MeshConfig
 from polysense.model.reconstruction.reconstruct import Reconstructor, reconstruct_files
-from polysense.model.reconstruction.view_alignment import AlignConfig
 from polysense.model.training.train import preset
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -37,12 +37,12 @@ def test_dict_round_trip_keeps_nested_configs_and_paths():
         reference="first",
         outputs=("gaussians",),
         pose_scale="auto",
-        align=AlignConfig(max_silhouette_cost=0.2, tilts_deg=(0.0,)),
+        hull_fusion=HullFusionConfig(mode="entry", mask_upsample=2),
         mesh=MeshConfig(watertight=True),
     )
     assert cfg.checkpoint == Path("w.safetensors")
     data = json.loads(json.dumps(cfg.to_dict()))
-    assert data["align"]["max_silhouette_cost"] == 0.2 and data["mesh"]["watertight"] is True
+    assert data["hull_fusion"]["mode"] == "entry" and data["mesh"]["watertight"] is True
     assert ReconstructConfig.from_dict(data) == cfg
     assert ReconstructConfig.from_dict({}) == ReconstructConfig()
 
@@ -55,7 +55,6 @@ def test_dict_round_trip_keeps_nested_configs_and_paths():
         ({"outputs": ()}, "outputs must be"),
         ({"pose_scale": -1.0}, "pose_scale must be"),
         ({"max_gaussians": 0}, "max_gaussians must be"),
-        ({"consistency_footprints": -0.5}, "consistency_footprints must be"),
     ],
 )
 def test_bad_fields_are_named(fields, message):
@@ -66,8 +65,8 @@ def test_bad_fields_are_named(fields, message):
 def test_unknown_keys_are_named():
     with pytest.raises(ValueError, match=r"unknown keys \['azimuth_checkpoint'\]"):
         ReconstructConfig.from_dict({"azimuth_checkpoint": "x"})
-    with pytest.raises(ValueError, match=r"ReconstructConfig.align: unknown keys \['nope'\]"):
-        ReconstructConfig.from_dict({"align": {"nope": 1}})
+    with pytest.raises(ValueError, match=r"ReconstructConfig.hull_fusion: unknown keys \[.nope.\]"):
+        ReconstructConfig.from_dict({"hull_fusion": {"nope": 1}})
 
 
 def test_reconstructor_wants_a_config():

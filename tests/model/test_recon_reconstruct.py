@@ -133,7 +133,7 @@ def test_any_size_and_mode_inputs_and_K_mapping(setup, tmp_path):
     np.testing.assert_allclose(res.cameras[0].K_px[:2, 2], [25.0, 15.0], atol=1e-6)
     np.testing.assert_allclose(res.cameras[1].K_px[:2, 2], [10.0, 35.0], atol=1e-6)
     assert np.isfinite(res.depth_z).all() and res.depth_z.shape == (2, 32, 32)
-    # incremental: adding a view reruns on all three
+    # adding a view reruns on all three
     res3 = rec.add_views([tmp_path / "g.png"])
     assert len(res3.cameras) == 3
     pv = prepare_view(np.ones((10, 10, 4), np.float32), 32)
@@ -165,9 +165,9 @@ def test_add_views_one_at_a_time_matches_all_at_once(setup):
     np.testing.assert_allclose(res_inc.cam0_from_cam, res_all.cam0_from_cam, atol=1e-5)
 
 
-def test_same_image_twice_registers_onto_itself(setup):
-    """A repeated image has the same own-frame geometry: registration puts it onto view 0 (identity pose),
-    carving changes nothing and merging fuses the duplicates, so the count stays that of one image."""
+def test_same_image_twice_costs_no_more_gaussians(setup):
+    """A repeated image: the output is the reference view and the queries (the other view is not placed), so
+    the count is that of one image (the economy check: the same image twice gives at most 1.05x)."""
     root, path = setup
     img = root / "fake-box-000" / "rgb" / "0000.png"
     model, _ = ckpt.load_model(path)
@@ -175,9 +175,8 @@ def test_same_image_twice_registers_onto_itself(setup):
         model.pixel_out.bias[7] = 3.0
     rec = Reconstructor(model=model)
     once, twice = rec.reconstruct([img]), rec.reconstruct([img, img])
-    np.testing.assert_allclose(twice.cam0_from_cam[1], np.eye(4), atol=1e-4)
-    assert twice.view_trusted.all()
-    assert abs(len(twice.gaussians) - len(once.gaussians)) <= 0.1 * len(once.gaussians)
+    assert twice.view_trusted.tolist().count(True) == 1
+    assert len(twice.gaussians) <= 1.05 * len(once.gaussians)
 
 
 def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
@@ -187,64 +186,10 @@ def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
     report = json.loads((tmp_path / "report.json").read_text())
     assert [a["view"] for a in report["alignment"]] == [0, 1, 2]
     assert all(0 <= v < 3 for v in report["views_left_out"])
-    assert {"carve", "consistency_filter", "merge", "align_views", "network"} <= set(report["timings_s"])
-
-
-def test_incremental_mode_runs_only_new_views_and_matches_all_at_once(setup):
-    """incremental=True: each add_views call runs the network on the new views only; adding 3 views one by
-    one places every view as giving them at once does (per-view seeded registration) and gives a merged set within the
-    IncrementalMerger tolerance (count within 25 %, mean-to-mean Chamfer below the median footprint; measured
-    93 against 115, 90 against 115 since a dependency update: merged Gaussians carry one view index, so the
-    cross-view rule of merge.py fuses a little more when views arrive one at a time)."""
-    from scipy.spatial import cKDTree
-
-    root, path = setup
-    imgs = [root / "fake-box-000" / "rgb" / f"{i:04d}.png" for i in range(3)]
-    model, _ = ckpt.load_model(path)
-    with torch.no_grad():  # untrained: make every pixel foreground so there is geometry to register and merge
-        model.pixel_out.bias[7] = 3.0
-    seen = []
-    model.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape[0] * args[0].shape[1]))
-    inc = Reconstructor(ReconstructConfig(incremental=True), model=model)
-    inc.reconstruct(imgs[:1])
-    for img in imgs[1:]:
-        res_inc = inc.add_views([img])
-    assert seen == [1, 1, 1]  # one image per call, never the earlier ones again
-    once = Reconstructor(ReconstructConfig(incremental=True), model=model)
-    res_all = once.reconstruct(imgs)
-    # the same placement of every view. Not compared as matrices: this untrained model predicts a flat square
-    # for every view, which a 180-degree turn maps onto itself with a zero residual too, so the two runs may
-    # break that exact tie differently (they did after a dependency update); the placed geometry is the same
-    fp = float(res_all.pixel_gaussians.footprint[res_all.pixel_gaussians.footprint > 0].median())
-    own = res_all.output.points_own[0].double().numpy().reshape(3, -1, 3)
-    for i in range(3):
-        p_inc = own[i] @ res_inc.cam0_from_cam[i][:3, :3].T + res_inc.cam0_from_cam[i][:3, 3]
-        p_all = own[i] @ res_all.cam0_from_cam[i][:3, :3].T + res_all.cam0_from_cam[i][:3, 3]
-        assert cKDTree(p_all).query(p_inc)[0].mean() < fp, i
-    assert [r["trusted"] for r in inc.alignment_info] == [r["trusted"] for r in once.alignment_info]
-    assert [r["view"] for r in inc.alignment_info] == [0, 1, 2]
-    a, b = res_inc.gaussians, res_all.gaussians
-    assert abs(len(a) - len(b)) <= 0.25 * len(b)
-    d_ab = cKDTree(b.means.double().numpy()).query(a.means.double().numpy())[0].mean()
-    d_ba = cKDTree(a.means.double().numpy()).query(b.means.double().numpy())[0].mean()
-    assert 0.5 * (d_ab + d_ba) < fp
-    with pytest.raises(ValueError, match="incremental"):
-        inc.add_views([imgs[0]], cam0_from_cam=np.repeat(np.eye(4)[None], 4, 0))
-    # unmerged: every view so far, pruned as the joint path writes it
-    raw = Reconstructor(ReconstructConfig(incremental=True, merge=False), model=model)
-    raw.reconstruct(imgs[:1])
-    r3 = raw.add_views(imgs[1:])
-    assert not r3.merged and set(r3.gaussians.view_index.tolist()) >= {0, 1, 2}
-
-
-def test_bench_add_views_times_both_modes(setup, tmp_path):
-    from polysense.bench.bench_model import bench_add_views
-
-    _, path = setup
-    model, _ = ckpt.load_model(path)
-    rows = bench_add_views(model, 3, 32, tmp_path)
-    assert [r["views_after"] for r in rows] == [2, 3]
-    assert all(r["joint_s"] > 0 and r["incremental_s"] > 0 for r in rows)
+    assert {"carve", "merge", "reference_view", "network"} <= set(report["timings_s"])
+    placed = [a["method"] for a in report["alignment"]]
+    assert sorted(placed) == ["not placed", "not placed", "reference"]
+    assert sorted(report["views_left_out"]) == [a["view"] for a in report["alignment"] if a["method"] == "not placed"]
 
 
 def test_known_poses_replace_registration(setup, tmp_path, capsys):
@@ -278,7 +223,7 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
     np.testing.assert_allclose([v["world_from_cam"] for v in got["views"]], want, atol=1e-5)
     assert "given poses" in got["world"]
     report = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert report["poses"]["pose_scale"] == 1.0 and "align_views" not in report["timings_s"]
+    assert report["poses"]["pose_scale"] == 1.0 and "hull_fusion" in report["timings_s"]
     assert [a["method"] for a in report["alignment"]] == ["given"] * 3
     np.testing.assert_allclose(report["poses"]["world_from_cam0"], cams[2].world_from_cam, atol=1e-9)
     # fitted scale: positive and finite (the tiny untrained model predicts no useful silhouettes)
@@ -306,9 +251,9 @@ def test_known_poses_replace_registration(setup, tmp_path, capsys):
     assert "pose_scale must be 'auto' or a positive number" in capsys.readouterr().err
 
 
-def test_mesh_fuses_only_the_reference_depth_with_registered_poses(setup, monkeypatch):
-    """Registered poses: the mesh's TSDF takes the reference view's depth alone (``registered_views`` restores
-    every placed view); given poses: every view. Checked on the arrays handed to ``extract_mesh``."""
+def test_mesh_fuses_only_the_placed_views(setup, monkeypatch):
+    """Pose-free: the mesh's TSDF takes the reference view's depth alone; given poses: every view. Checked on
+    the arrays handed to ``extract_mesh``."""
     from polysense.core import dataset_format
     from polysense.model.reconstruction import known_poses, mesh_extract
     from polysense.model.reconstruction.reconstruct import result_mesh
@@ -329,7 +274,6 @@ def test_mesh_fuses_only_the_reference_depth_with_registered_poses(setup, monkey
     assert not res.poses_given and res.mesh_views().sum() == 1 and res.mesh_views()[res.reference_view]
     assert result_mesh(res) == 1
     np.testing.assert_array_equal(seen[-1][0], res.depth_z[res.reference_view])
-    assert res.view_trusted.sum() > 1 and result_mesh(res, registered_views=True) == int(res.view_trusted.sum())
     cams, _ = dataset_format.read_cameras(obj)
     given = Reconstructor(model=model).reconstruct(
         imgs, cam0_from_cam=known_poses.relative_poses(np.stack([c.world_from_cam for c in cams]))

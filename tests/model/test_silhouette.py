@@ -1,4 +1,4 @@
-"""Silhouette consistency (model/reconstruction/silhouette.py) and silhouette-scored view registration on ray-cast views."""
+"""Silhouette consistency (model/reconstruction/silhouette.py) on ray-cast views."""
 
 import numpy as np
 import trimesh
@@ -7,7 +7,6 @@ from polysense.core import frames
 from polysense.core.cameras import Camera
 from polysense.generator.geometry_render import raycast_view
 from polysense.model.reconstruction import silhouette as sil
-from polysense.model.reconstruction import view_alignment as va
 
 S = 32
 
@@ -61,21 +60,6 @@ def test_carving_keeps_the_surface_and_drops_a_floater():
     assert not keep[len(surf) :].any()
     # a point may sit outside its own view's silhouette (it is its own pixel): only the others vote
     assert sil.silhouette_keep(floater[:1], T[:1], K[:1], fg[:1], np.array([0]), dilate_px=0).all()
-
-
-def test_silhouettes_register_a_view_that_shares_little_surface(rng):
-    """View 1 looks from 160 deg away; the reference is view 0's surface plus a coarse completion."""
-    mesh = _asymmetric_mesh()
-    (c0, p0, f0), (c1, p1, f1) = _view(mesh, 0.0), _view(mesh, 160.0, elevation_deg=5.0)
-    T_true = c0.cam_from_world @ c1.world_from_cam
-    completion = frames.transform_points(c0.cam_from_world, mesh.sample(300, seed=2))
-    completion += rng.normal(scale=0.02, size=completion.shape)  # the query Gaussians are not exact
-    pts, fg = np.stack([p0, p1]), np.stack([f0, f1]).astype(float)
-    K = np.stack([_K(), _K()])
-    poses, info = va.align_views(pts, fg, np.repeat(np.eye(4)[None], 2, 0), completion, rng=rng, K_px=K)
-    err = np.degrees(np.arccos(np.clip((np.trace(poses[1][:3, :3].T @ T_true[:3, :3]) - 1) / 2, -1, 1)))
-    assert err < 10, (err, info)
-    assert info[1]["trusted"] and info[1]["silhouette_cost"] < 0.1
 
 
 def test_inside_silhouette_many_matches_one_pose_at_a_time(rng):

@@ -34,7 +34,7 @@ import numpy as np
 from polysense.model.evaluation.baselines.interface import BaselineInput, BaselineOutput
 from polysense.model.evaluation.baselines.visual_hull import HullConfig, hull_points
 
-POST_PIXEL_STAGES = ("carve", "consistency_filter", "merge")
+POST_PIXEL_STAGES = ("hull_fusion", "carve", "merge")
 """Reconstructor stages that run after the pixel-aligned set exists (not part of ``pixel``'s time)."""
 UNMERGED_MIN_OPACITY = 0.02
 
