@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from polysense.core import dataset_format, frames, gaussian_ply
+from polysense.core.errors import InputError
 
 _DATA_KINDS = ("objects", "meshes", "cameras", "collections", "materials", "node_groups", "images")
 
@@ -53,8 +54,10 @@ def read_cameras_json(path: str | os.PathLike) -> list[dict]:
             if not (np.all(np.isfinite(K)) and np.all(np.isfinite(world_from_cam))) or K[0, 0] <= 0:
                 raise ValueError(f"view {i}: non-finite values or fx <= 0")
             out.append({"K": K, "world_from_cam": world_from_cam, "width": width, "height": height, "name": v.name})
-    except (OSError, KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: bad cameras.json: {exc}") from None
+    except InputError:  # parse_camera_file names the file and the problem
+        raise
+    except (OSError, KeyError, TypeError, ValueError, RecursionError) as exc:
+        raise InputError(f"{path}: bad cameras.json: {exc}") from None
     return out
 
 

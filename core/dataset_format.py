@@ -30,6 +30,7 @@ import numpy as np
 
 from polysense.core import atomic_write, frames
 from polysense.core.cameras import Camera
+from polysense.core.errors import InputError
 
 FORMAT_VERSION = 1
 CONVENTION = {
@@ -99,69 +100,129 @@ class CameraView:
     name: str | None = None  # cameras.json's optional view name
 
 
+def _load_json(path: Path, what: str):
+    """Decoded JSON of ``path``; FileNotFoundError when missing, InputError for anything that is not JSON."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:  # RecursionError: absurd nesting
+        raise InputError(f"{path}: not a JSON {what} ({str(exc)[:200]})") from None
+    except OSError as exc:
+        raise InputError(f"{path}: unreadable {what} ({exc})") from None
+
+
 def read_camera_file(path: str | os.PathLike) -> list[CameraView]:
     """The views of a polysense ``cameras.json`` (``views``) or a nerfstudio ``transforms.json`` (``frames``,
-    OpenGL camera-to-world, converted to OpenCV). FileNotFoundError when missing, ValueError naming the file
+    OpenGL camera-to-world, converted to OpenCV). FileNotFoundError when missing, InputError naming the file
     and the problem when it is not one of the two."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = _load_json(path, "poses file")
     except FileNotFoundError as exc:
         raise FileNotFoundError(f"{path}: poses file not found") from exc
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a JSON poses file ({exc})") from exc
     return parse_camera_file(path, data)
 
 
+def _numbers(path: Path, where: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` (nested JSON lists) as a finite float64 array of ``shape``, or InputError."""
+    flat, stack = [], [value]
+    while stack and len(flat) <= 64:
+        x = stack.pop()
+        if isinstance(x, list):
+            stack.extend(reversed(x))
+        elif isinstance(x, (int, float)) and not isinstance(x, bool):
+            flat.append(x)
+        else:
+            raise InputError(f"{path}: {where} holds {type(x).__name__} {str(x)[:40]!r}, not a number")
+    try:
+        arr = np.asarray(value, np.float64)
+    except (ValueError, OverflowError) as exc:  # ragged nesting, ints beyond float range
+        raise InputError(f"{path}: {where} is not a {'x'.join(map(str, shape))} matrix ({str(exc)[:80]})") from None
+    if arr.shape != shape:
+        raise InputError(f"{path}: {where} has shape {list(arr.shape)}, expected {list(shape)}")
+    if not np.isfinite(arr).all():
+        raise InputError(f"{path}: {where} holds NaN or infinite values")
+    return arr
+
+
+def _pixels(path: Path, where: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 1 <= value <= 1 << 20 or value % 1:
+        raise InputError(f"{path}: {where} is {str(value)[:40]!r}, not a positive whole number of pixels")
+    return int(value)
+
+
+def _camera(path: Path, where: str, K, world_from_cam: np.ndarray, width, height) -> Camera:
+    K = _numbers(path, f"{where} K", K, (3, 3))
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"{path}: {where} K has focal lengths {K[0, 0]}, {K[1, 1]}; they must be > 0")
+    return Camera(K, world_from_cam, _pixels(path, f"{where} width", width), _pixels(path, f"{where} height", height))
+
+
+def _is_path(value) -> bool:
+    return isinstance(value, str) and "\x00" not in value
+
+
+def _strings(path: Path, where: str, value) -> dict[str, str]:
+    if not isinstance(value, dict) or not all(isinstance(k, str) and _is_path(v) for k, v in value.items()):
+        raise InputError(f"{path}: {where} files must map names to paths (strings), got {str(value)[:60]!r}")
+    return dict(value)
+
+
 def parse_camera_file(path: Path, data: object) -> list[CameraView]:
-    """:func:`read_camera_file` on already decoded JSON (``path`` only names the file in errors)."""
+    """:func:`read_camera_file` on already decoded JSON (``path`` only names the file in errors).
+
+    Every pose is a finite [4,4] array, every K a finite [3,3] with positive focal lengths, every size a
+    positive whole number, every file map strings to strings; anything else raises InputError."""
     if isinstance(data, dict) and isinstance(data.get("views"), list):  # polysense cameras.json
         out = []
         for k, v in enumerate(data["views"]):
-            try:
-                T = np.asarray(v["world_from_cam"], np.float64)
-                files = dict(v.get("files", {}))
-            except (KeyError, TypeError, AttributeError, ValueError) as exc:
-                raise ValueError(f"{path}: view {k} has no world_from_cam ({exc})") from exc
-            try:
-                camera = Camera.from_json(v) if all(key in v for key in ("K", "width", "height")) else None
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"{path}: view {k} has a bad K, width or height ({exc})") from exc
-            out.append(CameraView(T, str(files.get("rgb", "")), camera, files, v.get("name")))
+            if not isinstance(v, dict) or "world_from_cam" not in v:
+                raise InputError(f"{path}: view {k} has no world_from_cam")
+            T = _numbers(path, f"view {k} world_from_cam", v["world_from_cam"], (4, 4))
+            files = _strings(path, f"view {k}", v.get("files", {}))
+            camera = None
+            if all(key in v for key in ("K", "width", "height")):
+                try:
+                    camera = _camera(path, f"view {k}", v["K"], T, v["width"], v["height"])
+                except InputError as exc:
+                    raise InputError(f"{path}: view {k} has a bad K, width or height ({exc})") from None
+            name = v.get("name")
+            out.append(CameraView(T, files.get("rgb", ""), camera, files, name if isinstance(name, str) else None))
         return out
     if isinstance(data, dict) and isinstance(data.get("frames"), list):  # nerfstudio transforms.json
         out = []
         for k, f in enumerate(data["frames"]):
-            try:
-                T = frames.world_from_cam_gl_to_cv(np.asarray(f["transform_matrix"], np.float64))
-            except (KeyError, TypeError, AttributeError, ValueError) as exc:
-                raise ValueError(f"{path}: frame {k} has no transform_matrix ({exc})") from exc
-            image = str(f.get("file_path", ""))
-            out.append(CameraView(T, image, _transforms_camera(f, T), {"rgb": image} if image else {}))
+            if not isinstance(f, dict) or "transform_matrix" not in f:
+                raise InputError(f"{path}: frame {k} has no transform_matrix")
+            gl = _numbers(path, f"frame {k} transform_matrix", f["transform_matrix"], (4, 4))
+            T = frames.world_from_cam_gl_to_cv(gl)
+            image = f.get("file_path", "")
+            if not _is_path(image):
+                raise InputError(f"{path}: frame {k} file_path is {str(image)[:40]!r}, not a path")
+            out.append(CameraView(T, image, _transforms_camera(path, k, f, T), {"rgb": image} if image else {}))
         return out
-    raise ValueError(f"{path}: neither a polysense cameras.json ('views') nor a nerfstudio transforms.json ('frames')")
+    raise InputError(f"{path}: neither a polysense cameras.json ('views') nor a nerfstudio transforms.json ('frames')")
 
 
-def _transforms_camera(frame: dict, world_from_cam: np.ndarray) -> Camera | None:
+def _transforms_camera(path: Path, k: int, frame: dict, world_from_cam: np.ndarray) -> Camera | None:
     """A transforms.json frame's camera when it carries per-frame intrinsics (as :func:`transforms_json` writes)."""
-    if not all(k in frame for k in ("fl_x", "fl_y", "cx", "cy", "w", "h")):
+    if not all(key in frame for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")):
         return None
-    K = np.array([[frame["fl_x"], 0, frame["cx"]], [0, frame["fl_y"], frame["cy"]], [0, 0, 1]], np.float64)
-    return Camera(K, world_from_cam, int(frame["w"]), int(frame["h"]))
+    K = [[frame["fl_x"], 0, frame["cx"]], [0, frame["fl_y"], frame["cy"]], [0, 0, 1]]
+    try:
+        return _camera(path, f"frame {k}", K, world_from_cam, frame["w"], frame["h"])
+    except InputError as exc:
+        raise InputError(f"{path}: frame {k} has bad intrinsics or size ({exc})") from None
 
 
 def read_cameras(object_dir: str | os.PathLike) -> tuple[list[Camera], list[dict[str, str]]]:
     """Cameras and per-view file maps of one object folder (its cameras.json; every view must have K and size)."""
     path = Path(object_dir) / "cameras.json"
-    try:
-        views = parse_camera_file(path, json.loads(path.read_text()))
-        if any(v.camera is None for v in views):
-            raise ValueError("a view lacks K, width or height")
-        return [v.camera for v in views], [v.files for v in views]
-    except FileNotFoundError:
-        raise
-    except (KeyError, ValueError, TypeError) as exc:
-        raise ValueError(f"{path}: malformed cameras.json ({exc})") from exc
+    views = parse_camera_file(path, _load_json(path, "cameras.json"))
+    if any(v.camera is None for v in views):
+        raise InputError(f"{path}: malformed cameras.json (a view lacks K, width or height)")
+    return [v.camera for v in views], [v.files for v in views]
 
 
 def append_jsonl(path: str | os.PathLike, record: dict) -> None:

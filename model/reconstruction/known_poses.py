@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from polysense.core import dataset_format, frames
+from polysense.core.errors import InputError
 from polysense.model.reconstruction.silhouette import silhouette_cost
 
 
@@ -44,10 +45,10 @@ def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str
     views = [(v.image, v.world_from_cam) for v in dataset_format.read_camera_file(path)]
     for name, T in views:
         if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
-            raise ValueError(f"{path}: the pose of {name or 'a view'} is not a finite 4x4 rigid transform")
+            raise InputError(f"{path}: the pose of {name or 'a view'} is not a finite 4x4 rigid transform")
         R = T[:3, :3]
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-            raise ValueError(f"{path}: the pose of {name or 'a view'} has no rotation part (scaled or mirrored)")
+            raise InputError(f"{path}: the pose of {name or 'a view'} has no rotation part (scaled or mirrored)")
     by_path = {str((path.parent / name).resolve()): k for k, (name, _) in enumerate(views) if name}
     by_name: dict[str, list[int]] = {}
     for k, (name, _) in enumerate(views):
@@ -61,7 +62,7 @@ def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str
             hits = by_name.get(img.name, [])
             if len(hits) != 1:
                 why = "no view" if not hits else f"{len(hits)} views"
-                raise ValueError(f"{path}: {why} for image {img} (matched by path, then by file name)")
+                raise InputError(f"{path}: {why} for image {img} (matched by path, then by file name)")
             k = hits[0]
         out.append(views[k][1])
     return np.stack(out)
