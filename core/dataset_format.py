@@ -235,34 +235,47 @@ def append_jsonl(path: str | os.PathLike, record: dict) -> None:
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The decoded lines of a JSON-lines file; a line that does not decode (a torn write from a killed run, cut
+    inside a UTF-8 sequence or the JSON, or garbage) is skipped."""
     path = Path(path)
     if not path.exists():
         return []
     out = []
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if not line:
+    for raw in path.read_bytes().splitlines():
+        raw = raw.strip()
+        if not raw:
             continue
         try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue  # torn write from a killed run
+            out.append(json.loads(raw.decode("utf-8")))
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+            continue
+    return out
+
+
+def _manifest(root: Path) -> list[tuple[str, Path]]:
+    """(uid, object folder) of every manifest record; InputError naming the manifest for a record that decodes
+    but is not an object with a string uid and dir (torn lines of a killed run are skipped by read_jsonl)."""
+    path = root / "manifest.jsonl"
+    out = []
+    for r in read_jsonl(path):
+        uid = r.get("uid") if isinstance(r, dict) else None
+        folder = r.get("dir", uid) if isinstance(r, dict) else None
+        if not isinstance(uid, str) or not isinstance(folder, str) or not folder or "\x00" in folder:
+            raise InputError(f"{path}: a record is not {{'uid': str, 'dir': str}}: {str(r)[:80]!r}")
+        out.append((uid, root / folder))
     return out
 
 
 def finished_uids(root: str | os.PathLike) -> set[str]:
     """uids listed in the manifest whose folder exists (the only objects a reader should trust)."""
-    root = Path(root)
-    return {r["uid"] for r in read_jsonl(root / "manifest.jsonl") if (root / r.get("dir", r["uid"])).is_dir()}
+    return {uid for uid, d in _manifest(Path(root)) if d.is_dir()}
 
 
 def list_objects(root: str | os.PathLike) -> list[Path]:
     """Finished object folders of a dataset, in manifest order (duplicates from reruns collapsed)."""
-    root = Path(root)
     seen, out = set(), []
-    for r in read_jsonl(root / "manifest.jsonl"):
-        d = root / r.get("dir", r["uid"])
-        if r["uid"] not in seen and d.is_dir():
-            seen.add(r["uid"])
+    for uid, d in _manifest(Path(root)):
+        if uid not in seen and d.is_dir():
+            seen.add(uid)
             out.append(d)
     return out

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from polysense.core import dataset_format, exr_io, frames, seeding
+from polysense.core.errors import InputError
 
 Split = Literal["train", "val", "all"]
 
@@ -143,35 +144,104 @@ class ObjectViews:
     surface_world: np.ndarray  # [P,3] float32
 
 
+def read_meta(obj_dir: Path) -> dict:
+    """An object folder's meta.json ({} when absent); InputError naming it when it is not a JSON object."""
+    path = Path(obj_dir) / "meta.json"
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise InputError(f"{path}: not a JSON meta.json ({str(exc)[:200]})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: meta.json is a {type(meta).__name__}, not an object")
+    files = meta.get("files", {})
+    if not isinstance(files, dict) or not all(isinstance(v, str) and "\x00" not in v for v in files.values()):
+        raise InputError(f"{path}: 'files' must map names to relative paths, got {str(files)[:60]!r}")
+    if not isinstance(meta.get("categories", []), list):
+        raise InputError(f"{path}: 'categories' must be a list, got {str(meta['categories'])[:60]!r}")
+    return meta
+
+
+def _view_file(obj_dir: Path, files: dict[str, str], key: str) -> Path:
+    path = obj_dir / files[key]
+    if not path.is_file():
+        raise InputError(f"{path}: missing per-view file ({key!r} in {obj_dir / 'cameras.json'})")
+    return path
+
+
+def _view_array(path: Path, arr: np.ndarray, cam, what: str, finite: bool = True) -> np.ndarray:
+    """``arr`` when it is [cam.height, cam.width, ...] and (``finite``) NaN-free, else InputError naming ``path``."""
+    if arr.shape[:2] != (cam.height, cam.width):
+        raise InputError(f"{path}: {what} is {arr.shape[1]}x{arr.shape[0]} px, cameras.json says {cam.width}x{cam.height}")
+    bad = np.isnan(arr) if finite == "no-nan" else ~np.isfinite(arr) if finite else np.zeros(1, bool)
+    if bad.any():
+        raise InputError(f"{path}: {what} holds {int(bad.sum())} {'NaN' if finite == 'no-nan' else 'non-finite'} values")
+    return arr
+
+
+def _surface_points(path: Path) -> np.ndarray:
+    """points_world [P,3] float32 (P >= 1, finite) of a points/surface.npz, else InputError naming it."""
+    import zipfile
+
+    try:
+        with np.load(path) as z:
+            surface = np.asarray(z["points_world"], np.float32)
+    except KeyError:
+        raise InputError(f"{path}: no 'points_world' array") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # not an npz, truncated, pickled objects
+        raise InputError(f"{path}: unreadable surface points ({exc})") from exc
+    if surface.ndim != 2 or surface.shape[1] != 3 or not len(surface) or not np.isfinite(surface).all():
+        raise InputError(f"{path}: surface points must be a finite, non-empty [P,3] array, got {surface.shape}")
+    return surface
+
+
 def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
-    """Read and resize every view of one object folder."""
+    """Read and resize every view of one object folder.
+
+    A missing, unreadable or inconsistent per-view file (size other than cameras.json's, NaN depth, normals that
+    are not finite unit-or-shorter vectors, bad surface points) raises InputError naming it."""
     from PIL import Image
 
+    from polysense.core.image_io import check_declared_size
+
     obj_dir = Path(obj_dir)
-    meta = json.loads((obj_dir / "meta.json").read_text()) if (obj_dir / "meta.json").is_file() else {}
+    meta = read_meta(obj_dir)
     cams, files = dataset_format.read_cameras(obj_dir)
+    if not cams:
+        raise InputError(f"{obj_dir / 'cameras.json'}: no views")
     size = cfg.image_size
     rgbp, alphas, depths, normals, Ks, world_from_cams, extras = [], [], [], [], [], [], []
     n_extra = extra_channels(cfg.sensors)
     lidar_world = _lidar_points(obj_dir, meta) if "lidar" in cfg.sensors else None
     for cam, f in zip(cams, files):
         if "rgb" not in f or "depth" not in f:
-            raise ValueError(f"{obj_dir}/cameras.json: a view lacks 'rgb' or 'depth' files")
+            raise InputError(f"{obj_dir}/cameras.json: a view lacks 'rgb' or 'depth' files")
         left, top, side = center_square_crop_box(cam.width, cam.height)
         crop = lambda a, t=top, l=left, s=side: a[t : t + s, l : l + s]  # noqa: E731
+        rgb_path = _view_file(obj_dir, f, "rgb")
         try:
-            with Image.open(obj_dir / f["rgb"]) as im:
+            with Image.open(rgb_path) as im:
+                check_declared_size(rgb_path, *im.size)
                 rgba = np.asarray(im.convert("RGBA"), dtype=np.float32) / 255.0
-        except OSError as exc:
-            raise ValueError(f"{obj_dir / f['rgb']}: unreadable view image ({exc})") from exc
-        rgba = crop(rgba)
+        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"{rgb_path}: unreadable view image ({exc})") from exc
+        rgba = crop(_view_array(rgb_path, rgba, cam, "the image"))
         premul = np.concatenate([rgba[..., :3] * rgba[..., 3:], rgba[..., 3:]], -1)
         small = resize_area(premul, size)
         rgbp.append(small[..., :3].astype(np.float16))
         alphas.append(small[..., 3].astype(np.float16))
-        depths.append(resize_nearest(crop(exr_io.read_depth_exr(obj_dir / f["depth"])), size).astype(np.float32))
+        depth_path = _view_file(obj_dir, f, "depth")
+        depth = _view_array(depth_path, exr_io.read_depth_exr(depth_path), cam, "depth", finite="no-nan")
+        depths.append(resize_nearest(crop(depth), size).astype(np.float32))
         if "normal" in f:
-            nrm = resize_nearest(crop(exr_io.read_rgb_exr(obj_dir / f["normal"])[..., :3]), size)
+            normal_path = _view_file(obj_dir, f, "normal")
+            nrm = _view_array(normal_path, exr_io.read_rgb_exr(normal_path)[..., :3], cam, "normals")
+            if np.abs(nrm).max(initial=0.0) > 1.001:
+                raise InputError(f"{normal_path}: normals have components beyond [-1, 1]: not unit vectors")
+            nrm = resize_nearest(crop(nrm), size)
         else:
             nrm = np.zeros((size, size, 3), np.float32)
         normals.append(nrm.astype(np.float16))
@@ -195,9 +265,8 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
     surf_rel = meta.get("files", {}).get("surface_points", "points/surface.npz")
     surf_path = obj_dir / surf_rel
     if not surf_path.is_file():
-        raise ValueError(f"{obj_dir}: missing surface points {surf_rel}")
-    with np.load(surf_path) as z:
-        surface = np.asarray(z["points_world"], np.float32)
+        raise InputError(f"{surf_path}: missing surface points ({obj_dir.name}/meta.json)")
+    surface = _surface_points(surf_path)
     return ObjectViews(
         uid=str(meta.get("uid", obj_dir.name)),
         family=str(meta.get("family", "")),
@@ -335,7 +404,7 @@ class ObjectDataset(torch.utils.data.Dataset):
             if not (Path(r) / "manifest.jsonl").is_file():
                 raise ValueError(f"{r}: not a polysense dataset (no manifest.jsonl)")
             for d in dataset_format.list_objects(r):
-                meta = json.loads((d / "meta.json").read_text()) if (d / "meta.json").is_file() else {"uid": d.name}
+                meta = read_meta(d) or {"uid": d.name}
                 meta.setdefault("uid", d.name)
                 if split == "all" or split_of(meta, cfg) == split:
                     dirs.append(d)
