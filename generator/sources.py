@@ -250,8 +250,6 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
             )
             raw_parts.append((np.asarray(v, float), np.asarray(f, np.int64), mat, None, None, f"part_{i}"))
     else:
-        import trimesh
-
         if ext == ".obj":
             warnings += [f"missing {m!r}: flat colour used" for m in _missing_obj_textures(path)]
         try:
