@@ -1,5 +1,7 @@
 """The reconstruction half of ``make demo``: reconstruct a held-out object of a generated dataset with the
-shipped checkpoint, score it against its ground truth for 1, 2 and 4 views, and draw a comparison figure.
+shipped checkpoint, pose-free and with the dataset's poses (known-pose hull fusion), score both against the
+ground truth for 1, 2 and 4 views (strict: the reference view's similarity alone; ICP: the eval's alignment),
+and draw a comparison figure.
 
     python -m polysense.demo.demo_reconstruct <dataset root> <out dir> [--figure PATH]
 """
@@ -7,6 +9,7 @@ shipped checkpoint, score it against its ground truth for 1, 2 and 4 views, and 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -85,8 +88,12 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
     out.mkdir(parents=True, exist_ok=True)
     written = reconstruct_files(images, out, reconstructor=rec)
     cfg = EvalConfig(dataset=root, points=8192)
-    records = evaluate_object(rec, obj, (1, 2, 4), cfg)
-    scores = {r["views"]: r["merged"] for r in records}
+    scores = {
+        mode: {
+            r["views"]: r for r in evaluate_object(rec, obj, (1, 2, 4), dataclasses.replace(cfg, oracle_poses=known))
+        }
+        for mode, known in (("pose-free", False), ("known poses", True))
+    }
     # Figure: each prediction next to the ground truth in its output frame (the reference view's camera), no
     # alignment needed.
     import trimesh
@@ -97,17 +104,20 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
     cams, _ = dataset_format.read_cameras(obj)
     gt_world = mesh.sample(6000, seed=0)
     panels, side = [], []
-    for n in (1, 4):
-        res = rec.reconstruct(images[:n])
+    world_from_cam = np.stack([cams[int(i)].world_from_cam for i in order[:4]])
+    runs = [(1, None), (4, None), (4, frames.ref_from_cam(world_from_cam[0], world_from_cam))]
+    for n, given in runs:
+        res = rec.reconstruct(images[:n], cam0_from_cam=given)
         r = res.reference_view
+        label = "known poses" if given is not None else "pose-free"
         if n == 1 or r != 0:
             gt = frames.transform_points(cams[int(order[r])].cam_from_world, gt_world)
             panels.append((f"ground truth, input {r}'s frame, front", gt, None))
             side.append((f"ground truth, input {r}'s frame, side", gt, None))
         g = res.gaussians.index(res.gaussians.opacities > 0.3)
         pts, col = g.means.double().numpy(), g.colors_rgb.numpy()
-        panels.append((f"{n} view(s): {len(res.gaussians)} Gaussians, input {r}'s frame, front", pts, col))
-        side.append((f"{n} view(s), side", pts, col))
+        panels.append((f"{n} view(s), {label}: {len(res.gaussians)} Gaussians, front", pts, col))
+        side.append((f"{n} view(s), {label}, side", pts, col))
     if figure is not None:
         comparison_figure(images, panels + side, figure)
     summary = {
@@ -115,7 +125,10 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
         "family": meta.get("family"),
         "categories": meta.get("categories"),
         "outputs": written,
-        "fscore_by_views": {n: s for n, s in scores.items()},
+        "fscore_by_views": {
+            mode: {n: {"strict": r["merged_strict"], "icp": r["merged"]} for n, r in rows.items()}
+            for mode, rows in scores.items()
+        },
     }
     dataset_format.write_json_atomic(out / "demo_summary.json", summary)
     report = json.loads(Path(written["report"]).read_text())
@@ -127,10 +140,13 @@ def reconstruct_demo(root: Path, out: Path, figure: Path | None = None, checkpoi
         f"  {report['counts']['written_gaussians']} Gaussians (merged from {report['counts']['pixel_gaussians']} pixel-aligned), "
         f"{report['timings_s']['total']:.2f} s"
     )
-    for n, s in scores.items():
-        print(
-            f"  {n} view(s): Chamfer {s['chamfer']:.4f}  F@0.05 {s['fscore@0.05']:.3f}  F@0.02 {s['fscore@0.02']:.3f}"
-        )
+    print("  F-score against the ground truth (strict: no ICP / after ICP):")
+    for mode, rows in scores.items():
+        cells = [
+            f"{n} view{'s' if n > 1 else ''} F@0.05 {r['merged_strict']['fscore@0.05']:.3f} / {r['merged']['fscore@0.05']:.3f}"
+            for n, r in rows.items()
+        ]
+        print(f"    {mode:<12} " + "   ".join(cells))
     if figure is not None:
         print(f"  figure: {figure}")
     return summary

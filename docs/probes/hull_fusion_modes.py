@@ -116,7 +116,11 @@ def main() -> None:
                 for name, o in zip(hulls, (obj_hi, obj)):
                     f = M.chamfer_fscore(hull_gt_points(o, ids), gt_pts, size)
                     rows[name][n].append({"strict": (f["fscore@0.05"], f["fscore@0.02"])})
-        print(obj_dir.name, flush=True)
+        last = {
+            name: [x["strict"][0] for x in (per_n[n][-1:] for n in args.views if per_n[n]) for x in x]
+            for name, per_n in rows.items()
+        }
+        print(obj_dir.name, json.dumps({k: [round(v, 3) for v in vals] for k, vals in last.items()}), flush=True)
     lines = [
         "| fusion (known poses) | "
         + " | ".join(f"{n} views strict F@.05 / F@.02 (ICP F@.05)" for n in args.views)

@@ -6,18 +6,24 @@ that hull and its first *exit*. The network's per-pixel depth is good in relief 
 silhouette sees) but has errors of ~0.13 object units (docs/model_training.md); the hull is exact on the
 silhouette rim and tightens with every added view. Fusion keeps the better of the two per pixel:
 
-* ``clip`` (default): distance = clip(predicted, entry, exit). A prediction in front of the hull is pulled
-  back onto it, one behind the hull's far side forward onto it; inside, the network's relief stands.
+* ``clip``: distance = clip(predicted, entry, exit). A prediction in front of the hull is pulled back onto it,
+  one behind the hull's far side forward onto it; inside, the network's relief stands.
 * ``entry``: distance = entry, the hull surface itself (a visual hull sampled at the views' pixels).
 * ``max``: distance = max(predicted, entry); only the near bound.
-* ``blend``: entry + w (clip - entry) with w = min(1, ``blend_views`` / (V - 1)) for V voting views: the
-  hull tightens with views, so the network's relief counts less the more silhouettes bound the ray.
+* ``blend`` (default): entry + w (clip - entry) with w = min(1, ``blend_views`` / (V - 1)) for V voting views:
+  the hull tightens with views, so the network's relief counts less the more silhouettes bound the ray
+  (``clip`` at 2 and 3 views, two thirds of the way to ``clip`` at 4, 0.29 at 8).
 
 The masks can be taken at ``mask_upsample`` x the network's resolution (its foreground probability resampled
 bilinearly, then thresholded), which places the silhouette rims to a fraction of a network pixel.
 
-A Gaussian whose ray never enters the hull is dropped, as is a query Gaussian outside it. The measurement
-that chose the default is ``docs/probes/hull_fusion_modes.py`` (README of docs/probes).
+A Gaussian whose ray never enters the hull is dropped, as is a query Gaussian outside it. Chosen on data/eval
+with ground-truth poses (``docs/probes/hull_fusion_modes.py``; 27 objects for the first three rows, the first 9
+for the rest, docs/probes/hull_fusion_modes_eval9.md), strict F@0.05 at 2 / 4 / 8 views: silhouette carving
+(release 0.1) 0.576 / 0.590 / 0.607, clip 0.596 / 0.713 / 0.771, entry 0.498 / 0.673 / 0.864. At 4 / 8 views on
+the 9: clip 0.685 / 0.756, entry 0.706 / 0.857, blend 0.723 / 0.859; the visual hull of the exact masks at
+the dataset's 128 px 0.728 / 0.878, at the network's 64 px 0.709 / 0.868. Masks at twice the network's
+resolution changed F@0.05 by at most 0.007.
 
 Conventions: points in the output (reference) camera frame, ``cam0_from_cam`` [V,4,4] OpenCV axes, ``K_px``
 [V,3,3] on the masks' pixel grid, masks ``fg`` [V,H,W] bool. numpy only.
@@ -40,7 +46,7 @@ FusionMode = Literal["clip", "entry", "max", "blend"]
 class HullFusionConfig:
     """How each pixel ray is searched for its interval inside the visual hull."""
 
-    mode: FusionMode = "clip"
+    mode: FusionMode = "blend"
     """clip: clip(predicted, entry, exit); entry: the hull surface; max: max(predicted, entry); blend: see above."""
     blend_views: float = 2.0
     """``blend``: the weight of the network's distance is min(1, blend_views / (V - 1))."""

@@ -97,3 +97,19 @@ def test_interval_search_matches_its_slow_twin():
     assert (h == h_ref).mean() >= 0.9
     both = h & h_ref
     assert (np.abs(e[both] - e_ref[both]) < 0.01).mean() >= 0.85
+
+
+def test_blend_is_clip_at_two_views_and_leans_to_the_hull_with_more():
+    T, K, fg = _sphere_views(8)
+    o, d = _foreground_rays(T[0], K[0], fg[0])
+    means = o + (np.linalg.norm(o) * 1.1)[None, None] * d  # every prediction too deep
+    src = np.zeros(len(d), int)
+    two = [
+        hf.fuse_into_hull(means, src, T[:2], K[:2], fg[:2], hf.HullFusionConfig(mode=m))[0] for m in ("blend", "clip")
+    ]
+    np.testing.assert_allclose(two[0], two[1])
+    blend, entry, clip = (
+        hf.fuse_into_hull(means, src, T, K, fg, hf.HullFusionConfig(mode=m))[0] for m in ("blend", "entry", "clip")
+    )
+    w = 2.0 / 7  # blend_views / (V - 1)
+    np.testing.assert_allclose(blend, entry + w * (clip - entry), atol=1e-9)
