@@ -231,13 +231,18 @@ def object_records(
     meta: dict,
     bar=None,
     condition: str = "",
+    counts: dict | None = None,
 ) -> list[dict]:
-    """Records of ``jobs`` = (method, views, view ids) on one object, resuming from / saving to ``path``."""
+    """Records of ``jobs`` = (method, views, view ids) on one object, resuming from / saving to ``path``;
+    ``counts["resumed"]`` / ``counts["ran"]`` are incremented when given."""
     key = scoring_key(cfg)
     saved = json.loads(path.read_text()) if path.is_file() else {}
     records = saved.get("records", []) if saved.get("scoring") == key else []
     have = {(r["method"], r["views"], r.get("condition", "")) for r in records}
     todo = [j for j in jobs if (j[0], j[1], condition) not in have]
+    if counts is not None:
+        counts["resumed"] = counts.get("resumed", 0) + len(jobs) - len(todo)
+        counts["ran"] = counts.get("ran", 0) + len(todo)
     if bar is not None:
         bar.update(len(jobs) - len(todo))
     if todo:
@@ -281,19 +286,22 @@ def run_compare(cfg: CompareConfig, baselines: Baselines | None = None) -> dict:
     n_jobs = len(objs) * len(cfg.views) * len(cfg.methods)
     bar = tqdm(total=n_jobs, unit="run", desc="compare", disable=not cfg.progress, dynamic_ncols=True)
     records: list[dict] = []
+    counts = {"resumed": 0, "ran": 0}
     t0 = time.perf_counter()
     for d in objs:
         obj = load_object(d)
         order = view_order(obj.uid, len(obj.rgb), cfg.seed)
         jobs = [(m, n, [int(i) for i in order[:n]]) for n in cfg.views if n <= len(order) for m in cfg.methods]
         records += object_records(baselines, obj, jobs, cfg, out / "objects" / f"{obj.uid}.json",
-                                  {"dataset": str(cfg.dataset)}, bar)  # fmt: skip
+                                  {"dataset": str(cfg.dataset)}, bar, counts=counts)  # fmt: skip
     bar.close()
     summary = {
         "command": command_line(),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()},
         "objects": len(objs),
         "seconds_total": time.perf_counter() - t0,
+        "runs": counts,
+        "method_seconds_total": float(sum(r["seconds"] for r in records)),
         "environment": environment(),
         "methods": {m: METHODS[m].description for m in cfg.methods},
         "by_method_views": report.aggregate(records, lambda r: (r["method"], r["views"])),

@@ -79,6 +79,18 @@ def failure_cell(row: dict | None) -> str:
     return "–" if row is None else f"{row['failures']} / {row['runs']}"
 
 
+def _runs_line(summary: dict) -> str:
+    """How much of the table this invocation computed (the rest resumed from objects/*.json)."""
+    runs = summary.get("runs", {})
+    line = f"The methods' own time, summed over all runs: {summary.get('method_seconds_total', 0):.0f} s."
+    if runs.get("resumed"):
+        line += (f" This invocation ran {runs.get('ran', 0)} runs and resumed {runs['resumed']} from objects/*.json "
+                 f"(recorded by earlier invocations, same scoring settings), {summary['seconds_total']:.0f} s.")  # fmt: skip
+    else:
+        line += f" Wall time {summary['seconds_total']:.0f} s."
+    return line
+
+
 def compare_markdown(summary: dict, records: list[dict], methods, views) -> str:
     t = summary["by_method_views"]
     cfg = summary["config"]
@@ -93,7 +105,7 @@ def compare_markdown(summary: dict, records: list[dict], methods, views) -> str:
         f"Dataset `{cfg['dataset']}`, {summary['objects']} objects, views {list(views)} (the first n of polysense "
         f"eval's fixed permutation, seed {cfg['seed']}); {cfg['points']} GT mesh samples; one process, torch on "
         f"{cfg['threads']} thread(s); {env.get('cpus')} CPUs; numpy {env.get('numpy')}, torch {env.get('torch')}, "
-        f"pycolmap {env.get('pycolmap')}; code at commit {env.get('git_commit')}. Total {summary['seconds_total']:.0f} s.",
+        f"pycolmap {env.get('pycolmap')}; code at commit {env.get('git_commit')}. {_runs_line(summary)}",
         "",
         "**Strict** score: the prediction in its own frame, only the similarity its reference view fixes "
         "(Umeyama on the reference view's GT-foreground pixels for per-pixel methods; the GT camera of the "
@@ -208,9 +220,10 @@ def write_compare_charts(summary: dict, methods, views, out) -> None:
         ax.set(xscale="log", xlabel="seconds per object (log)", ylabel=f"strict F@{tau} (failures = 0)",
                title=f"accuracy vs time, strict F@{tau}", ylim=(0, 1.02))  # fmt: skip
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, loc="lower right")
-    fig.text(0.5, 0.01, "marker label = number of input views", ha="center", fontsize=7)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
+    fig.text(0.5, 0.065, "marker label = number of input views", ha="center", fontsize=7)
+    fig.tight_layout(rect=(0, 0.09, 1, 1))
     fig.savefig(out / "accuracy_vs_time.png", dpi=110)
     plt.close(fig)
 

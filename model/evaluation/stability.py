@@ -9,7 +9,7 @@ scores strict F@0.05 < 0.3 (:func:`polysense.model.evaluation.strict_score.is_fa
 =============== ====================================================================== =====
 condition       what                                                                   views
 =============== ====================================================================== =====
-clean           the procedural families, materials drawn as usual (the control)        4
+clean           SUITE_FAMILIES objects, materials drawn as usual (the control)         4
 glass           the clean objects' shapes and cameras, every part glass                4
 metal           ... every part metal                                                   4
 textureless     ... every part textureless diffuse                                     4
@@ -70,14 +70,19 @@ class Condition:
     description: str = ""
 
 
+SUITE_FAMILIES = ("box_stack", "vase", "torus", "blob", "cup", "gear")
+"""Families of every non-thin source, in this order, so --quick's two objects differ in kind: sharp and
+multi-part (box_stack) and smooth from the family the shipped model never trained on (vase, its validation
+family); the full suite adds genus 1, organic, thin shell and concave teeth."""
+
 SOURCES = {
-    "clean": Source(4),
-    "glass": Source(4, category="glass"),
-    "metal": Source(4, category="metal"),
-    "textureless": Source(4, category="textureless"),
-    "thin": Source(4, families=("table", "wireframe")),
-    "opposite": Source(2, cameras="opposite"),
-    "arc": Source(8, cameras="arc"),
+    "clean": Source(4, SUITE_FAMILIES),
+    "glass": Source(4, SUITE_FAMILIES, category="glass"),
+    "metal": Source(4, SUITE_FAMILIES, category="metal"),
+    "textureless": Source(4, SUITE_FAMILIES, category="textureless"),
+    "thin": Source(4, ("table", "wireframe")),
+    "opposite": Source(2, SUITE_FAMILIES, cameras="opposite"),
+    "arc": Source(8, SUITE_FAMILIES, cameras="arc"),
 }
 
 CONDITIONS = (
@@ -300,6 +305,7 @@ def run_stability(cfg) -> dict:
     total = sum(len(objects[c.source]) for c in CONDITIONS) * len(cfg.methods)
     bar = tqdm(total=total, unit="run", desc="stability", disable=not cfg.progress, dynamic_ncols=True)
     records: list[dict] = []
+    counts = {"resumed": 0, "ran": 0}
     for cond in CONDITIONS:
         for d in objects[cond.source]:
             obj = C.load_object(d)
@@ -307,7 +313,9 @@ def run_stability(cfg) -> dict:
             ids = [int(i) for i in view_order(obj.uid, len(obj.rgb), cfg.seed)[: cond.views]]
             jobs = [(m, cond.views, ids) for m in cfg.methods]
             path = out / "objects" / f"{cond.name}__{obj.uid}.json"
-            records += C.object_records(baselines, obj, jobs, cfg, path, {"condition": cond.name}, bar, cond.name)
+            records += C.object_records(
+                baselines, obj, jobs, cfg, path, {"condition": cond.name}, bar, cond.name, counts
+            )
     bar.close()
     table = report.aggregate(records, lambda r: (r["method"], r["condition"]))
     summary = {
@@ -318,6 +326,8 @@ def run_stability(cfg) -> dict:
         "conditions": [dataclasses.asdict(c) for c in CONDITIONS],
         "generation_seconds": t_gen,
         "seconds_total": time.perf_counter() - t0,
+        "runs": counts,
+        "method_seconds_total": float(sum(r["seconds"] for r in records)),
         "environment": C.environment(),
         "by_method_condition": table,
     }
@@ -328,7 +338,7 @@ def run_stability(cfg) -> dict:
 
 
 def stability_markdown(summary: dict, methods) -> str:
-    from polysense.model.evaluation.compare_report import _fmt, failure_cell
+    from polysense.model.evaluation.compare_report import _fmt, _runs_line, failure_cell
 
     t = summary["by_method_condition"]
     conds = [c["name"] for c in summary["conditions"]]
@@ -336,8 +346,8 @@ def stability_markdown(summary: dict, methods) -> str:
     rule = "|---|" + "---:|" * (len(conds) + 1)
     lines = ["# polysense compare --suite stability", "", "```", summary["command"], "```", "",
              f"{summary['objects_per_condition']} objects per condition, generated with seed {summary['suite_seed']} "
-             f"(`model/evaluation/stability.py`); total {summary['seconds_total']:.0f} s "
-             f"({summary['generation_seconds']:.0f} s generation). A run fails when it crashes, returns no result "
+             f"(`model/evaluation/stability.py`); {_runs_line(summary)} Generation in this invocation "
+             f"{summary['generation_seconds']:.0f} s. A run fails when it crashes, returns no result "
              "or an empty / non-finite one, or scores strict F@0.05 < 0.3. Code at commit "
              f"{summary['environment'].get('git_commit')}; {summary['environment'].get('cpus')} CPUs, torch on "
              f"{summary['config']['threads']} thread(s).", "",

@@ -3,7 +3,9 @@
 predictions.
 
 * ``polysense``: the merged Gaussians, pose-free (views registered by the model, consensus reference view);
-* ``pixel``: the same run's unmerged pixel-aligned + query Gaussians (opacity >= 0.02, as the unmerged PLY);
+* ``pixel``: the same run's unmerged pixel-aligned + query Gaussians, as ``polysense reconstruct --no-merge``
+  writes them: opacity >= 0.02, views registration could not place left out (``polysense eval``'s "pixel"
+  column keeps every view's);
 * ``polysense-oracle``: the merged Gaussians with the ground-truth relative poses given (``cam0_from_cam``;
   ``polysense eval --oracle-poses``);
 * ``hull``: the visual hull (:mod:`.visual_hull`) of the model's predicted masks (foreground probability > 0.5,
@@ -165,9 +167,14 @@ class PolysenseRunner:
         return self._output(run.result, run.result.gaussians, views, run.wall_s, "reconstruct wall time", 1)
 
     def pixel(self, views: BaselineInput) -> BaselineOutput:
+        import torch
+
         run = self._pose_free(views)
         g = run.result.pixel_gaussians
-        g = g.index(g.opacities >= UNMERGED_MIN_OPACITY)
+        trusted = torch.as_tensor(np.asarray(run.result.view_trusted, bool))
+        vi = g.view_index
+        placed = (vi < 0) | trusted[vi.clamp_min(0)]  # queries, and the views registration placed
+        g = g.index(placed & (g.opacities >= UNMERGED_MIN_OPACITY))
         return self._output(
             run.result,
             g,
