@@ -67,18 +67,19 @@ checkpoint: setup
 	  --export model/checkpoints/polysense_small.safetensors
 	mkdir -p docs/training && cp runs/cpu/curve.csv runs/cpu/curve.png runs/cpu/train_config.json docs/training/
 
-# The held-out evaluations in docs/ (issue 4's check): data/test (27 objects, seed 3) and data/test2 (81
-# objects, seed 21, docs/eval_test2/PROTOCOL.md); generation resumes, ~1 h in all on 2 CPU cores.
+# The held-out check of this release (docs/eval_test3/PROTOCOL.md, committed before the split existed): data/test3
+# (27 objects, seed 43), every method of polysense compare, then polysense eval pose-free and with ground-truth
+# poses, and each view step's change with its standard error; generation and compare resume; ~40 min on 2 cores.
+# Release 0.1's held-out splits (data/test, data/test2) and their evaluations run at commit b9c4d27.
 HELDOUT_GEN := --views 8 --resolution 128 --no-write-glb
 heldout: setup
-	$(PY) -m polysense.cli generate --out data/test --count 27 --seed 3 $(HELDOUT_GEN)
-	$(PY) -m polysense.cli generate --out data/test2 --count 81 --seed 21 $(HELDOUT_GEN)
-	$(PY) -m polysense.cli eval --dataset data/test --split all --out docs/eval
-	$(PY) -m polysense.cli eval --dataset data/test2 --split all --out docs/eval_test2
-	$(PY) -m polysense.cli eval --dataset data/test2 --split all --reference first --out docs/eval_test2_first
-	$(PY) docs/probes/eval_view_steps.py --pool docs/eval/eval.json docs/eval_test2/eval.json > docs/eval_test2/view_steps.txt
-	$(PY) docs/probes/eval_view_steps.py docs/eval_test2/eval.json docs/eval_test2_first/eval.json >> docs/eval_test2/view_steps.txt
-	$(PY) docs/probes/eval_view_steps.py --by-family docs/eval_test2/eval.json docs/eval_test2_first/eval.json > docs/eval_test2/by_family.txt
+	$(PY) -m polysense.cli generate --out data/test3 --count 27 --seed 43 $(HELDOUT_GEN)
+	$(PY) -m polysense.cli compare --dataset data/test3 --out docs/eval_test3/compare
+	$(PY) -m polysense.cli eval --dataset data/test3 --split all --out docs/eval_test3/eval
+	$(PY) -m polysense.cli eval --dataset data/test3 --split all --oracle-poses --out docs/eval_test3/eval_oracle
+	for f in eval eval_oracle; do for s in --strict ""; do \
+	  $(PY) docs/probes/eval_view_steps.py $$s docs/eval_test3/$$f/eval.json; \
+	  $(PY) docs/probes/eval_view_steps.py $$s --by-family docs/eval_test3/$$f/eval.json; done; done > docs/eval_test3/view_steps.txt
 
 # polysense compare (issue 19): every method on a freshly generated split (9 objects, seed 7, ~1 min) at 1/2/4/8
 # views -> docs/compare/ (compare.md, accuracy_vs_time.png, fscore_vs_views.png, ~8 min), then the stability
