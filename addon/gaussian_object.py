@@ -133,7 +133,11 @@ def build_gaussian_object(data: gp.GaussianPlyData, name: str, display_mode: str
     obj = bpy.data.objects.new(name, mesh)
     obj[LAYOUT_PROP] = json.dumps([list(p) for p in data.layout()])
     obj[COMMENTS_PROP] = json.dumps(list(data.comments))
-    gaussian_display.add_display_modifier(obj, points_only=gaussian_display.points_only_for(display_mode, len(data)))
+    gaussian_display.add_display_modifier(
+        obj,
+        points_only=gaussian_display.points_only_for(display_mode, len(data)),
+        splats=gaussian_display.splats_for(display_mode),
+    )
     return obj
 
 

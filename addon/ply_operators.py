@@ -20,7 +20,9 @@ _DISPLAY_ITEMS = (
     ("AUTO", "Auto", f"Ellipsoids up to {gaussian_display.AUTO_POINTS_THRESHOLD:,} Gaussians, points above"),
     ("ELLIPSOIDS", "Ellipsoids", "Oriented, scaled ellipsoid instances (renders in Cycles and EEVEE)"),
     ("POINTS", "Points", "Light point mode for millions of splats"),
-)
+    ("SPLATS", "Splats", "Each Gaussian renders with its anisotropic exp(-r^2/2) falloff and opacity, as in a 3DGS "
+     "viewer (Cycles and EEVEE; raises Cycles' transparent bounces)"),
+)  # fmt: skip
 
 
 def import_gaussian_ply(context, filepath: str, axes: str = "OPENCV", display_mode: str = "AUTO", collection=None):
@@ -31,6 +33,8 @@ def import_gaussian_ply(context, filepath: str, axes: str = "OPENCV", display_mo
     data = gaussian_ply.read_gaussian_ply(filepath)
     name = os.path.splitext(os.path.basename(filepath))[0] or "Gaussians"
     obj = gaussian_object.build_gaussian_object(data, name, display_mode=display_mode)
+    if gaussian_display.splats_for(display_mode):
+        gaussian_display.splat_render_settings(context.scene)
     if axes == "OPENCV":
         from mathutils import Matrix
 
@@ -97,7 +101,7 @@ class POLYSENSE_OT_export_gaussian_ply(bpy.types.Operator, ExportHelper):
 
 
 class POLYSENSE_OT_gaussian_display(bpy.types.Operator):
-    """Switch the selected Gaussian objects between ellipsoids and points"""
+    """Switch the selected Gaussian objects between ellipsoids, points and splats"""
 
     bl_idname = "polysense.gaussian_display"
     bl_label = "Gaussian Display"
@@ -105,11 +109,14 @@ class POLYSENSE_OT_gaussian_display(bpy.types.Operator):
 
     points_only: bpy.props.BoolProperty(name="Points Only", default=False)
     sigma_scale: bpy.props.FloatProperty(name="Sigma Scale", default=gaussian_display.DEFAULT_SIGMA_SCALE, min=0.0)
+    splats: bpy.props.BoolProperty(name="Splats", default=False, description="Splat-faithful display (over the others)")
 
     def execute(self, context):
         objs = [o for o in context.selected_objects if gaussian_display.MODIFIER_NAME in o.modifiers]
         for obj in objs:
-            gaussian_display.set_display(obj, self.points_only, self.sigma_scale)
+            gaussian_display.set_display(obj, self.points_only, self.sigma_scale, self.splats)
+        if objs and self.splats:
+            gaussian_display.splat_render_settings(context.scene)
         return {"FINISHED"} if objs else {"CANCELLED"}
 
 
