@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         "--reference",
         choices=["consensus", "first"],
         default="consensus",
-        help="the reconstructor's reference view (first: the behaviour before the tenth session)",
+        help="the reconstructor's reference view (first: the behaviour before commit ae40e4c)",
     )
     args = ap.parse_args(argv)
     result = run(args.checkpoint, args.resolution, reference=args.reference)

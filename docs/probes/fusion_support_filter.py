@@ -2,7 +2,7 @@
 when it lies within 1 footprint of a Gaussian of any *other* view (view 0 above opacity 0.1 and the queries
 included), so surface that two registered views agree on survives even where view 0 and the queries have
 nothing. Runs `polysense eval` with it; arguments are eval's
-(fourth session: --dataset data/eval --split all --out out/probe_support)."""
+(docs/notes/0008: --dataset data/eval --split all --out out/probe_support)."""
 
 import sys
 

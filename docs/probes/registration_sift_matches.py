@@ -2,7 +2,7 @@
 and view i, ratio-test + cross-check matches, lifted to 3D with the *ground-truth* depth (an upper bound: the
 network's depth is worse), RANSAC rigid fit (3 points, 0.05 inlier distance, at least 4 inliers). Prints how many
 pairs get a pose and how many of those are within 10 / 20 degrees of the true relative rotation.
-Usage: DATASET N_OBJECTS (fourth session: data/eval 27)."""
+Usage: DATASET N_OBJECTS (docs/notes/0008: data/eval 27)."""
 
 import sys
 from pathlib import Path
