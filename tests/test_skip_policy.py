@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 SAMPLE = """
 import pytest
 
@@ -39,13 +41,17 @@ def _run(tmp_path: Path, require_all: bool) -> str:
     return r.stdout
 
 
+@pytest.mark.slow
 def test_require_all_turns_a_skip_into_a_failure(tmp_path):
     out = _run(tmp_path, require_all=True)
-    assert "FAILED test_sample.py::test_plain_skip" in out and "forbids skips" in out and "optional thing missing" in out
+    assert (
+        "FAILED test_sample.py::test_plain_skip" in out and "forbids skips" in out and "optional thing missing" in out
+    )
     assert "SKIPPED [1] test_sample.py" in out and "POLYSENSE_REAL_ASSETS not set" in out  # not expected: a skip
     assert "XFAIL" in out and "1 failed" in out
 
 
+@pytest.mark.slow
 def test_without_the_flag_skips_stay_skips(tmp_path):
     out = _run(tmp_path, require_all=False)
     assert "2 skipped, 1 xfailed" in out and "FAILED" not in out

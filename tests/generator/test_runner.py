@@ -29,6 +29,7 @@ def _cfg(tmp_path, **kw) -> GenerateConfig:
     return GenerateConfig(**args)
 
 
+@pytest.mark.slow
 def test_dataset_format_files(tmp_path):
     cfg = _cfg(tmp_path, count=2)
     s = run(cfg, progress=False)
@@ -65,6 +66,7 @@ def test_resume_skips_finished_and_overwrite_redoes(tmp_path):
     assert len(fmt.list_objects(cfg.out)) == 3
 
 
+@pytest.mark.slow
 def test_regenerate_one_object_identically(tmp_path):
     a = _cfg(tmp_path, count=3, out=str(tmp_path / "a"))
     run(a, progress=False)
@@ -134,6 +136,7 @@ def test_timeout_kills_worker_and_resume_finishes(tmp_path):
     assert len(s2.done) == 2
 
 
+@pytest.mark.slow
 def test_worker_crash_is_recorded_and_run_continues(tmp_path):
     import multiprocessing as mp
 

@@ -35,6 +35,7 @@ def _scores(mesh, gt):
     return M.chamfer_fscore(pts, gt)
 
 
+@pytest.mark.slow
 def test_tsdf_mesh_from_exact_depth_scores_high(scene):
     _, v, gt = scene
     m = extract_mesh(v.depth_z, v.K_px, v.cam0_from_cam, v.foreground, v.colors_rgb, MeshConfig(resolution=64))

@@ -58,6 +58,7 @@ def test_align_prediction_with_icp_on_noisy_correspondences(rng):
     assert np.abs(aligned - gt).max() < 0.02
 
 
+@pytest.mark.slow
 def test_align_without_correspondences(rng):
     import trimesh
 

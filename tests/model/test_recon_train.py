@@ -66,6 +66,7 @@ def test_sampler_is_deterministic_and_shares_views_across_ranks():
     assert lr_at(0, cfg) < lr_at(cfg.warmup_steps, cfg)
 
 
+@pytest.mark.slow
 def test_train_writes_checkpoints_and_resumes(fake_root, tmp_path):
     cfg = dataclasses.replace(
         preset("tiny"),
