@@ -130,11 +130,13 @@ def reconstruct_files(
             files,
             extra={
                 "reference_view": result.reference_view,
+                "placed_views": [int(i) for i in np.flatnonzero(result.view_trusted)],
                 "world": f"input camera {result.reference_view}'s OpenCV frame ("
                 + (
                     "given poses, translations x pose_scale"
                     if world_from_cam is not None
-                    else "predicted cameras, pose-free"
+                    else "pose-free: only the views in placed_views are placed; the others carry the network's "
+                    "own pose estimate, which is not reliable"
                 )
                 + ")",
             },

@@ -190,6 +190,9 @@ def test_report_lists_alignment_and_views_left_out(setup, tmp_path):
     placed = [a["method"] for a in report["alignment"]]
     assert sorted(placed) == ["not placed", "not placed", "reference"]
     assert sorted(report["views_left_out"]) == [a["view"] for a in report["alignment"] if a["method"] == "not placed"]
+    reconstruct_files(imgs, tmp_path / "c", ReconstructConfig(checkpoint=path, outputs=("cameras",)))
+    cams = json.loads((tmp_path / "c" / "cameras.json").read_text())
+    assert cams["placed_views"] == [cams["reference_view"]] and len(cams["views"]) == 3
 
 
 def test_known_poses_replace_registration(setup, tmp_path, capsys):
