@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from polysense.core.errors import InputError
+
 
 def _principled_info(material: Any) -> dict:
     """base_color (linear RGB), roughness, metallic, texture path (or None) of a Blender material."""
@@ -48,25 +50,115 @@ def _principled_info(material: Any) -> dict:
     return info
 
 
+_FBX_MAGIC = b"Kaydara FBX Binary  \x00\x1a\x00"
+_FBX_SCALAR_SIZES = {b"Z": 1, b"B": 1, b"C": 1, b"Y": 2, b"I": 4, b"F": 4, b"D": 8, b"L": 8}
+_FBX_ARRAY_STRIDES = {b"b": 1, b"c": 1, b"i": 4, b"f": 4, b"l": 8, b"d": 8}
+#: Largest ratio of decompressed to compressed bytes zlib can produce (~1032:1), with some slack.
+_ZLIB_MAX_RATIO = 1100
+
+
+def check_fbx_structure(path: Path) -> None:
+    """Walk a binary FBX's node records the way Blender's parser will, without building anything, and raise
+    InputError naming the file when a declared count or length does not fit in the file.
+
+    Blender's parser (io_scene_fbx/parse_fbx.py) allocates ``[None] * property_count`` and a decompression buffer
+    of the declared array length before reading them, so a few flipped bytes in a 16 KiB file made it allocate
+    tens of GiB. Here: every record ends inside its parent, its properties fit in its property list, every
+    string and array fits in the bytes left, and a compressed array declares no more than zlib could expand."""
+    import struct
+
+    data = Path(path).read_bytes()
+    if not data.startswith(_FBX_MAGIC):
+        return  # not a binary FBX: Blender's importer reports ASCII or unknown files itself
+    if len(data) < len(_FBX_MAGIC) + 4:
+        raise InputError(f"{path}: truncated FBX header")
+    (version,) = struct.unpack_from("<I", data, len(_FBX_MAGIC))
+    head, width = ("<IIIB", 13) if version < 7500 else ("<QQQB", 25)
+
+    def fail(pos: int, problem: str) -> InputError:
+        return InputError(f"{path}: corrupt FBX at byte {pos}: {problem}")
+
+    # (position of the next record, end of the enclosing block, whether this is the top level)
+    stack = [(len(_FBX_MAGIC) + 4, len(data), True)]
+    while stack:
+        pos, block_end, top = stack.pop()
+        if pos + width > block_end:
+            if top:
+                raise fail(pos, "the file ends before the closing null record")
+            raise fail(pos, "a nested block ends inside a record header")
+        end, n_props, props_len, name_len = struct.unpack_from(head, data, pos)
+        if end == 0:  # null record: end of this level
+            if not top and data[pos : pos + width] != b"\x00" * width:
+                raise fail(pos, "bad null record")
+            continue
+        props_start = pos + width + name_len
+        if not props_start + props_len <= end <= block_end:
+            raise fail(pos, f"record ends at {end}, outside its block ({props_start + props_len}..{block_end})")
+        if n_props > props_len:
+            raise fail(pos, f"{n_props} properties declared in {props_len} bytes")
+        q, props_end = props_start, props_start + props_len
+        for _ in range(n_props):
+            if q >= props_end:
+                raise fail(q, "property list shorter than its property count")
+            code = data[q : q + 1]
+            q += 1
+            if code in _FBX_SCALAR_SIZES:
+                q += _FBX_SCALAR_SIZES[code]
+            elif code in (b"S", b"R"):
+                if q + 4 > props_end:
+                    raise fail(q, "string length past the property list")
+                q += 4 + struct.unpack_from("<I", data, q)[0]
+            elif code in _FBX_ARRAY_STRIDES:
+                if q + 12 > props_end:
+                    raise fail(q, "array header past the property list")
+                length, encoding, comp_len = struct.unpack_from("<III", data, q)
+                q += 12 + comp_len
+                size = length * _FBX_ARRAY_STRIDES[code]
+                if (encoding == 0 and size != comp_len) or (encoding == 1 and size > _ZLIB_MAX_RATIO * comp_len + 64):
+                    raise fail(q, f"an array of {length} values declared in {comp_len} bytes (encoding {encoding})")
+                if encoding not in (0, 1):
+                    raise fail(q, f"unknown array encoding {encoding}")
+            else:
+                raise fail(q - 1, f"unknown property type {code!r}")
+            if q > props_end:
+                raise fail(q, "a property runs past the property list")
+        if q != props_end:
+            raise fail(q, "property list length does not match its properties")
+        if top:
+            stack.append((end, block_end, True))  # the next top-level record follows this one
+        if props_end < end:  # nested records, closed by a null record just before ``end``
+            if end - props_end < width:
+                raise fail(props_end, "nested block too short for its null record")
+            if props_end < end - width:
+                stack.append((props_end, end - width, False))
+            if data[end - width : end] != b"\x00" * width:
+                raise fail(end - width, "nested block lacks its null record")
+        if not top:
+            # siblings: the next record at ``end`` within the same block, until the block is used up
+            if end < block_end:
+                stack.append((end, block_end, False))
+
+
 def load_fbx_parts(path: Path) -> list[tuple[np.ndarray, np.ndarray, dict]]:
     """Import ``path`` in a clean scene; one part per (mesh object, material slot) that has triangles.
 
     Returns ``[(vertices [V,3] float64 world, faces [F,3] int64, info), ...]`` with info keys ``name``,
     ``object``, ``base_color`` (linear RGB), ``roughness``, ``metallic``, ``texture`` (absolute path or None).
-    Raises ValueError naming the file when it is missing, unreadable or holds no triangles.
+    Raises InputError naming the file when it is missing, unreadable or holds no triangles.
     """
     import bpy
 
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: FBX file does not exist")
+        raise InputError(f"{path}: FBX file does not exist")
+    check_fbx_structure(path)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     try:
         result = bpy.ops.import_scene.fbx(filepath=str(path))
     except Exception as exc:  # the importer raises RuntimeError (or worse) on corrupt files
-        raise ValueError(f"{path}: Blender's FBX importer failed ({exc})") from exc
+        raise InputError(f"{path}: Blender's FBX importer failed ({exc})") from exc
     if "FINISHED" not in result:
-        raise ValueError(f"{path}: Blender's FBX importer returned {sorted(result)}")
+        raise InputError(f"{path}: Blender's FBX importer returned {sorted(result)}")
     depsgraph = bpy.context.evaluated_depsgraph_get()
     parts: list[tuple[np.ndarray, np.ndarray, dict]] = []
     for ob in bpy.context.scene.objects:
@@ -101,5 +193,5 @@ def load_fbx_parts(path: Path) -> list[tuple[np.ndarray, np.ndarray, dict]]:
         finally:
             ob_eval.to_mesh_clear()
     if not parts:
-        raise ValueError(f"{path}: FBX file contains no mesh triangles")
+        raise InputError(f"{path}: FBX file contains no mesh triangles")
     return parts
