@@ -106,7 +106,8 @@ def build_gaussian_mesh(data: gp.GaussianPlyData, name: str):
         n = len(data)
         mesh.vertices.add(n)
         positions = np.ascontiguousarray(data.positions, dtype=np.float32)
-        mesh.attributes["position"].data.foreach_set("vector", positions.ravel())
+        if n:  # a mesh without vertices has no position attribute (a PLY may hold 0 Gaussians)
+            mesh.attributes["position"].data.foreach_set("vector", positions.ravel())
         cols = data.columns()
         for prop, code in layout:
             if prop in _POSITION and np.dtype(code).str[1:] == "f4":
@@ -173,7 +174,8 @@ def gaussian_data_from_object(obj) -> gp.GaussianPlyData:
     mesh = obj.data
     n = len(mesh.vertices)
     positions = np.empty(3 * n, np.float32)
-    mesh.attributes["position"].data.foreach_get("vector", positions)
+    if n:  # no position attribute without vertices
+        mesh.attributes["position"].data.foreach_get("vector", positions)
     positions = positions.reshape(n, 3)
     names = set(mesh.attributes.keys())
     if LAYOUT_PROP in obj:

@@ -28,10 +28,11 @@ _DISPLAY_ITEMS = (
 def import_gaussian_ply(context, filepath: str, axes: str = "OPENCV", display_mode: str = "AUTO", collection=None):
     """Read ``filepath`` and link a new Gaussian object into ``collection`` (default: the active one).
 
-    Raises ValueError (bad file) before anything is added to the scene.
+    Raises InputError (polysense.core.errors, a ValueError) naming the file before anything is added to the scene.
     """
     data = gaussian_ply.read_gaussian_ply(filepath)
-    name = os.path.splitext(os.path.basename(filepath))[0] or "Gaussians"
+    # Blender names are UTF-8: a file name that is not (a surrogate-escaped str) is shown with replacement marks
+    name = os.fsencode(os.path.splitext(os.path.basename(filepath))[0]).decode("utf-8", "replace") or "Gaussians"
     obj = gaussian_object.build_gaussian_object(data, name, display_mode=display_mode)
     if gaussian_display.splats_for(display_mode):
         gaussian_display.splat_render_settings(context.scene)

@@ -88,12 +88,19 @@ def import_mesh_ply(context, path: str | os.PathLike, collection, parent):
 
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: mesh file not found")
+        raise InputError(f"{path}: mesh file not found")
+    try:
+        os.fsencode(path).decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: the path is not valid UTF-8, which Blender's PLY importer cannot open") from None
     before = {o.session_uid for o in bpy.data.objects}
-    result = bpy.ops.wm.ply_import(filepath=str(path))
+    try:
+        result = bpy.ops.wm.ply_import(filepath=str(path))
+    except RuntimeError as exc:  # the operator reports a bad file as RuntimeError("Error: PLY Importer: ...")
+        raise InputError(f"{path}: Blender's PLY importer failed ({str(exc).strip()})") from None
     new_objs = [o for o in bpy.data.objects if o.session_uid not in before]
     if "FINISHED" not in result or len(new_objs) != 1 or new_objs[0].type != "MESH":
-        raise ValueError(f"{path}: Blender's PLY importer did not produce one mesh ({result})")
+        raise InputError(f"{path}: Blender's PLY importer did not produce one mesh ({result})")
     obj = new_objs[0]
     for coll in list(obj.users_collection):
         coll.objects.unlink(obj)
@@ -159,7 +166,7 @@ def import_reconstruction(
 ):  # fmt: skip
     """Build the collection from ``out_dir`` and link it to the scene; returns it.
 
-    Raises ValueError naming the bad file; then the scene and blend data are as before.
+    Raises InputError naming the bad file; then the scene and blend data are as before.
     """
     from . import gaussian_object
 
@@ -167,7 +174,7 @@ def import_reconstruction(
     files = {k: out_dir / v for k, v in OUTPUT_FILES.items()}
     missing = [str(files[k]) for k in outputs if not files[k].is_file()]
     if missing:
-        raise ValueError(f"reconstruction output missing: {', '.join(missing)}")
+        raise InputError(f"{out_dir}: reconstruction output missing: {', '.join(missing)}")
     # parse files before creating anything
     gaussians = gaussian_ply.read_gaussian_ply(files["gaussians"]) if "gaussians" in outputs else None
     views = read_cameras_json(files["cameras"]) if "cameras" in outputs else []
