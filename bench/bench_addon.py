@@ -11,6 +11,10 @@ Clicks (issue 23): the built extension zip installed into a fresh bpy process, t
 this interpreter and forced, two clicks on the same images with a fresh process per click (Keep Model Loaded
 off: what every click cost before the model worker) and then two with the model worker, all in one run;
 beside each click its ``report.json`` total (the reconstruction's own time) and the import into the scene.
+
+Splats (issue 23): the splat display mode in Cycles against the reference rasterizer on a reconstruction
+(bench/splat_fidelity.py: PSNR / SSIM, from the reconstruction's reference camera and two views turned
++-30 degrees about the Gaussians), and Cycles' time per frame at ``--splat-sizes`` random Gaussians.
 """
 
 from __future__ import annotations
@@ -254,6 +258,65 @@ def _bench_clicks(given_images: list[str] | None, work: Path) -> list[str]:
     return out
 
 
+def _bench_splats(images: list[str], what: str, sizes: list[int], work: Path) -> list[str]:
+    """Markdown lines of the splat display section (fidelity on a reconstruction of ``images``, timing)."""
+    try:
+        from polysense.bench import splat_fidelity as sf
+        from polysense.model import checkpoint as ckpt
+    except ImportError as exc:
+        return [f"Splat comparison skipped: {exc}."]
+    rec = work / "splat_reconstruction"
+    cmd = [sys.executable, "-m", "polysense.cli.main", "reconstruct", *images, "-o", str(rec), "--checkpoint",
+           str(ckpt.DEFAULT_CHECKPOINT), "--outputs", "gaussians", "cameras"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return [f"Splat comparison failed: {(proc.stderr.strip().splitlines() or ['?'])[-1][:200]}"]
+    from polysense.core.gaussian_ply import read_gaussian_ply
+
+    cameras = json.loads((rec / "cameras.json").read_text())
+    ref = cameras["views"][cameras["reference_view"]]
+    K, ref_pose, size = np.array(ref["K"]), np.array(ref["world_from_cam"]), (ref["width"], ref["height"])
+    n_splats = len(read_gaussian_ply(rec / "gaussians.ply"))
+    center = np.median(read_gaussian_ply(rec / "gaussians.ply").positions, axis=0)
+    out = [
+        f"The reconstruction of {what} ({n_splats} Gaussians, shipped checkpoint), rendered at "
+        f"{size[0]}x{size[1]} px by Cycles (CPU, pixel filter 0.01 px: one sample at each pixel centre, as the "
+        "reference evaluates; deterministic) and by model/reconstruction/gaussian_render.py (3DGS's 0.3 px^2 "
+        "dilation, blending in display values), white background. *Linear*: the default (splats emit linear "
+        "colour, Standard view: overlaps blend in linear light); *viewer*: `splat_render_settings(scene, "
+        "viewer_blend=True)` (stored colours, Raw view: blends as a 3DGS viewer). The last column is the "
+        "linear render against the reference blending in linear light too: the geometry alone.",
+        "",
+        "| camera | blend | PSNR dB | SSIM | PSNR dB, reference blending linear |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for label, angle in (("reference view", 0.0), ("turned +30 deg", 30.0), ("turned -30 deg", -30.0)):
+        pose = sf.orbit_world_from_cam(ref_pose, center, np.radians(angle))
+        r = sf.compare(rec / "gaussians.ply", K, pose, *size, background=1.0)
+        lin, view = r["standard"], r["viewer_blend"]
+        out.append(
+            f"| {label} | linear | {lin['psnr_db']:.1f} | {lin['ssim']:.3f} | {lin['psnr_linear_blend_db']:.1f} |"
+        )
+        out.append(f"| {label} | viewer | {view['psnr_db']:.1f} | {view['ssim']:.3f} | |")
+        print(out[-2], out[-1], sep="\n", flush=True)
+    if sizes:
+        from polysense.core import frames
+
+        out += ["", "Time per frame, Cycles CPU, 256x256 px, 1 sample, random Gaussians (normal centres, "
+                    "sigma ~ 0.018, opacity 0.3-0.95) seen from 6 units; render = `bpy.ops.render.render` "
+                    "(Geometry Nodes evaluation, BVH build and path tracing), import = the PLY into the scene.",
+                "", "| splats | import s | render s |", "|---:|---:|---:|"]  # fmt: skip
+        K = frames.K_from_fov(np.radians(50), 256, 256)
+        pose = frames.look_at_world_from_cam_cv(np.array([0.0, -6.0, 1.0]), np.zeros(3))
+        for n in sizes:
+            ply = sf.random_gaussians(work / f"splats_{n}.ply", n, np.random.default_rng(0))
+            _, timing = sf.render_blender(ply, K, pose, 256, 256)
+            out.append(f"| {n:,} | {timing['import_s']:.2f} | {timing['render_s']:.1f} |")
+            print(out[-1], flush=True)
+            ply.unlink()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == _WORKER:
@@ -264,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reconstruct-views", type=int, nargs="*", default=[1, 4, 8])
     ap.add_argument("--click-images", nargs="*", default=None, help="inputs of the click timing (default: data/eval)")
     ap.add_argument("--no-clicks", action="store_true", help="skip the first / second click timing")
+    ap.add_argument("--splat-sizes", type=int, nargs="*", default=[100_000, 1_000_000])
+    ap.add_argument("--no-splats", action="store_true", help="skip the splat display comparison and timing")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "bench_addon.md"))
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -305,10 +370,15 @@ def main(argv: list[str] | None = None) -> int:
                 lines += ["| images | seconds | objects imported |", "|---:|---:|---:|", *rows]
             print("\n".join(lines[-len(rows) - 2 :]), flush=True)
         if not args.no_clicks:
+            load = f"Load average (1 min) before the clicks: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs."
             click_lines = _bench_clicks(args.click_images, work)
             lines += ["", "## First and second click: fresh process vs model worker (CPU, external Python)", ""]
-            lines += click_lines
+            lines += [load, "", *click_lines]
             print("\n".join(click_lines), flush=True)
+        if not args.no_splats:
+            images, what = _click_images(args.click_images, work)
+            lines += ["", "## Splat display against the reference rasterizer (Cycles, CPU)", ""]
+            lines += _bench_splats(images, what, args.splat_sizes, work)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
