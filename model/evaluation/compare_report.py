@@ -2,8 +2,8 @@
 
 Means: "all runs" counts a run without a score (crash, no model, empty output, no strict similarity) as 0;
 "scored" averages the runs that have one. Seconds are means over all runs, failed ones included (time spent
-failing is time spent). The Pareto front of the accuracy-vs-time chart is over every (method, views) point:
-no other point is both faster and at least as accurate.
+failing is time spent). The Pareto front of the accuracy-vs-time chart is over every (method, views) point
+scoring above 0: no other point is both faster and at least as accurate.
 """
 
 from __future__ import annotations
@@ -213,9 +213,11 @@ def write_compare_charts(summary: dict, methods, views, out) -> None:
                 ax.annotate(str(v), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=6, color=colors[m])
                 xs.append(x)
                 ys.append(y)
-        if xs:
-            idx = pareto_front(np.asarray(xs), np.asarray(ys))
-            px, py = np.asarray(xs)[idx], np.asarray(ys)[idx]
+        scored = [i for i, y in enumerate(ys) if y > 0]  # a method without any result is not a trade-off
+        if scored:
+            sx, sy = np.asarray(xs)[scored], np.asarray(ys)[scored]
+            idx = pareto_front(sx, sy)
+            px, py = sx[idx], sy[idx]
             ax.step(px, py, where="post", color="k", lw=1, ls="--", zorder=2, label="Pareto front")
         ax.set(xscale="log", xlabel="seconds per object (log)", ylabel=f"strict F@{tau} (failures = 0)",
                title=f"accuracy vs time, strict F@{tau}", ylim=(0, 1.02))  # fmt: skip

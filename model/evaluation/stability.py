@@ -346,7 +346,7 @@ def stability_markdown(summary: dict, methods) -> str:
     rule = "|---|" + "---:|" * (len(conds) + 1)
     lines = ["# polysense compare --suite stability", "", "```", summary["command"], "```", "",
              f"{summary['objects_per_condition']} objects per condition, generated with seed {summary['suite_seed']} "
-             f"(`model/evaluation/stability.py`); {_runs_line(summary)} Generation in this invocation "
+             f"(`model/evaluation/stability.py`). {_runs_line(summary)} Generation in this invocation "
              f"{summary['generation_seconds']:.0f} s. A run fails when it crashes, returns no result "
              "or an empty / non-finite one, or scores strict F@0.05 < 0.3. Code at commit "
              f"{summary['environment'].get('git_commit')}; {summary['environment'].get('cpus')} CPUs, torch on "
