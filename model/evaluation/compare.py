@@ -27,6 +27,7 @@ with no result (crash, no model, empty or non-finite output) scores 0 in the mea
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shlex
 import sys
@@ -41,7 +42,7 @@ from polysense.core import dataset_format
 from polysense.model.evaluation.baselines import DEFAULT_METHODS, METHODS, BaselineInput, Baselines
 from polysense.model.evaluation.strict_score import GroundTruth, evaluate_output, is_failure
 
-SCORING_VERSION = 1
+SCORING_VERSION = 2
 """Bumped when the scoring changes, so resumed per-object records from older scoring are recomputed."""
 
 
@@ -252,8 +253,8 @@ def object_records(
                 bar.set_postfix_str(f"{obj.uid} {method} {n}v")
             views, gt = inputs_for(obj, ids, pts, cfg.seed)
             rec = run_one(baselines, method, views, gt, cfg)
-            rec.update({"uid": obj.uid, "family": obj.family, "categories": obj.categories,
-                        "shape_tags": obj.shape_tags, "view_ids": [int(i) for i in ids], "condition": condition})  # fmt: skip
+            rec.update({"uid": obj.uid, "family": obj.family, "categories": obj.categories, "shape_tags": obj.shape_tags,
+                        "view_ids": [int(i) for i in ids], "condition": condition, "git_commit": git_commit()})  # fmt: skip
             records.append(rec)
             path.parent.mkdir(parents=True, exist_ok=True)
             dataset_format.write_json_atomic(path, {"uid": obj.uid, **meta, "scoring": key, "records": records})
@@ -301,6 +302,7 @@ def run_compare(cfg: CompareConfig, baselines: Baselines | None = None) -> dict:
         "objects": len(objs),
         "seconds_total": time.perf_counter() - t0,
         "runs": counts,
+        "record_commits": record_commits(records),
         "method_seconds_total": float(sum(r["seconds"] for r in records)),
         "environment": environment(),
         "methods": {m: METHODS[m].description for m in cfg.methods},
@@ -310,6 +312,14 @@ def run_compare(cfg: CompareConfig, baselines: Baselines | None = None) -> dict:
     (out / "compare.md").write_text(report.compare_markdown(summary, records, cfg.methods, cfg.views))
     report.write_compare_charts(summary, cfg.methods, cfg.views, out)
     return {**summary, "records": records}
+
+
+def record_commits(records: list[dict]) -> dict:
+    """{commit: number of records computed at it} (resumed records keep the commit they were computed at)."""
+    out: dict = {}
+    for r in records:
+        out[str(r.get("git_commit"))] = out.get(str(r.get("git_commit")), 0) + 1
+    return out
 
 
 def _set_threads(n: int) -> None:
@@ -329,18 +339,25 @@ def command_line() -> str:
     return "polysense compare " + " ".join(shlex.quote(a) for a in args)
 
 
+@functools.cache
+def git_commit() -> str | None:
+    """Short hash of the checkout's HEAD (None outside a git checkout): the code a record came from."""
+    import subprocess
+
+    try:
+        repo = Path(__file__).resolve().parents[2]
+        rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    except OSError:
+        return None
+    return rev.stdout.strip() or None
+
+
 def environment() -> dict:
     import os
     import platform
-    import subprocess
 
-    env = {"python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine()}
-    try:  # the code the numbers came from
-        repo = Path(__file__).resolve().parents[2]
-        rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-        env["git_commit"] = rev.stdout.strip() or None
-    except OSError:
-        env["git_commit"] = None
+    env = {"python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),
+           "git_commit": git_commit()}  # fmt: skip
     for name in ("numpy", "torch", "pycolmap", "scipy"):
         try:
             mod = __import__(name)

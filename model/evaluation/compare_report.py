@@ -82,7 +82,9 @@ def failure_cell(row: dict | None) -> str:
 def _runs_line(summary: dict) -> str:
     """How much of the table this invocation computed (the rest resumed from objects/*.json)."""
     runs = summary.get("runs", {})
-    line = f"The methods' own time, summed over all runs: {summary.get('method_seconds_total', 0):.0f} s."
+    commits = ", ".join(f"{c} ({n} runs)" for c, n in summary.get("record_commits", {}).items())
+    line = f"Records computed at commit {commits}. The methods' own time, summed over all runs: "
+    line += f"{summary.get('method_seconds_total', 0):.0f} s."
     if runs.get("resumed"):
         line += (f" This invocation ran {runs.get('ran', 0)} runs and resumed {runs['resumed']} from objects/*.json "
                  f"(recorded by earlier invocations, same scoring settings), {summary['seconds_total']:.0f} s.")  # fmt: skip
@@ -105,7 +107,7 @@ def compare_markdown(summary: dict, records: list[dict], methods, views) -> str:
         f"Dataset `{cfg['dataset']}`, {summary['objects']} objects, views {list(views)} (the first n of polysense "
         f"eval's fixed permutation, seed {cfg['seed']}); {cfg['points']} GT mesh samples; one process, torch on "
         f"{cfg['threads']} thread(s); {env.get('cpus')} CPUs; numpy {env.get('numpy')}, torch {env.get('torch')}, "
-        f"pycolmap {env.get('pycolmap')}; code at commit {env.get('git_commit')}. {_runs_line(summary)}",
+        f"pycolmap {env.get('pycolmap')}. {_runs_line(summary)}",
         "",
         "**Strict** score: the prediction in its own frame, only the similarity its reference view fixes "
         "(Umeyama on the reference view's GT-foreground pixels for per-pixel methods; the GT camera of the "

@@ -327,6 +327,7 @@ def run_stability(cfg) -> dict:
         "generation_seconds": t_gen,
         "seconds_total": time.perf_counter() - t0,
         "runs": counts,
+        "record_commits": C.record_commits(records),
         "method_seconds_total": float(sum(r["seconds"] for r in records)),
         "environment": C.environment(),
         "by_method_condition": table,
@@ -348,9 +349,8 @@ def stability_markdown(summary: dict, methods) -> str:
              f"{summary['objects_per_condition']} objects per condition, generated with seed {summary['suite_seed']} "
              f"(`model/evaluation/stability.py`). {_runs_line(summary)} Generation in this invocation "
              f"{summary['generation_seconds']:.0f} s. A run fails when it crashes, returns no result "
-             "or an empty / non-finite one, or scores strict F@0.05 < 0.3. Code at commit "
-             f"{summary['environment'].get('git_commit')}; {summary['environment'].get('cpus')} CPUs, torch on "
-             f"{summary['config']['threads']} thread(s).", "",
+             "or an empty / non-finite one, or scores strict F@0.05 < 0.3. "
+             f"{summary['environment'].get('cpus')} CPUs, torch on {summary['config']['threads']} thread(s).", "",
              "## Failures (n failed / n)", "", head, rule]  # fmt: skip
     for m in methods:
         rows = [t.get(f"{m}|{c}") for c in conds]
