@@ -170,13 +170,15 @@ def _view_file(obj_dir: Path, files: dict[str, str], key: str) -> Path:
     return path
 
 
-def _view_array(path: Path, arr: np.ndarray, cam, what: str, finite: bool = True) -> np.ndarray:
-    """``arr`` when it is [cam.height, cam.width, ...] and (``finite``) NaN-free, else InputError naming ``path``."""
+def _view_array(path: Path, arr: np.ndarray, cam, what: str, allow_inf: bool = False) -> np.ndarray:
+    """``arr`` when it is [cam.height, cam.width, ...] and finite (``allow_inf``: NaN-free), else InputError."""
     if arr.shape[:2] != (cam.height, cam.width):
-        raise InputError(f"{path}: {what} is {arr.shape[1]}x{arr.shape[0]} px, cameras.json says {cam.width}x{cam.height}")
-    bad = np.isnan(arr) if finite == "no-nan" else ~np.isfinite(arr) if finite else np.zeros(1, bool)
+        raise InputError(
+            f"{path}: {what} is {arr.shape[1]}x{arr.shape[0]} px, cameras.json says {cam.width}x{cam.height}"
+        )
+    bad = np.isnan(arr) if allow_inf else ~np.isfinite(arr)
     if bad.any():
-        raise InputError(f"{path}: {what} holds {int(bad.sum())} {'NaN' if finite == 'no-nan' else 'non-finite'} values")
+        raise InputError(f"{path}: {what} holds {int(bad.sum())} {'NaN' if allow_inf else 'non-finite'} values")
     return arr
 
 
@@ -234,7 +236,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
         rgbp.append(small[..., :3].astype(np.float16))
         alphas.append(small[..., 3].astype(np.float16))
         depth_path = _view_file(obj_dir, f, "depth")
-        depth = _view_array(depth_path, exr_io.read_depth_exr(depth_path), cam, "depth", finite="no-nan")
+        depth = _view_array(depth_path, exr_io.read_depth_exr(depth_path), cam, "depth", allow_inf=True)
         depths.append(resize_nearest(crop(depth), size).astype(np.float32))
         if "normal" in f:
             normal_path = _view_file(obj_dir, f, "normal")
