@@ -200,18 +200,40 @@ def _missing_obj_textures(path: Path) -> list[str]:
     return missing
 
 
-def _load_trimesh_scene(path: Path, ext: str):
+_TEXTURE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tga", ".tif", ".tiff", ".webp")
+
+
+def _load_trimesh_scene(path: Path, ext: str, warnings: list[str]):
     """``trimesh.load`` of ``path`` as a scene, companion files (MTL, textures, .bin) from its folder.
 
     trimesh names the geometry after the file and hashes that name as UTF-8, which fails for a file name
-    that is not valid UTF-8 (a surrogate-escaped ``str``); the resolver is given a UTF-8-safe spelling."""
+    that is not valid UTF-8 (a surrogate-escaped ``str``); the resolver is given a UTF-8-safe spelling. A
+    companion texture that does not decode is handed to trimesh as missing (a flat colour, as for a texture
+    that is not there) with a warning, instead of failing the whole mesh when trimesh decodes it."""
     import io
 
     import trimesh
+    from PIL import Image
 
     resolver = trimesh.resolvers.FilePathResolver(str(path))
     resolver.file_path = os.fsencode(path).decode("utf-8", "replace")
     resolver.file_name = os.path.basename(resolver.file_path)
+    get = resolver.get
+
+    def get_checked(name: str) -> bytes:
+        data = get(name)
+        if str(name).lower().endswith(_TEXTURE_EXTENSIONS):
+            try:
+                with Image.open(io.BytesIO(data)) as im:
+                    if im.width * im.height > Image.MAX_IMAGE_PIXELS:
+                        raise ValueError(f"{im.width}x{im.height} pixels")
+                    im.load()
+            except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+                warnings.append(f"texture {name!r} does not decode ({exc}): flat colour used")
+                raise FileNotFoundError(name) from None
+        return data
+
+    resolver.get = get_checked
     return trimesh.load(
         io.BytesIO(path.read_bytes()), file_type=ext[1:], resolver=resolver, force="scene", process=False
     )
@@ -253,7 +275,7 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
         if ext == ".obj":
             warnings += [f"missing {m!r}: flat colour used" for m in _missing_obj_textures(path)]
         try:
-            scene = _load_trimesh_scene(path, ext)
+            scene = _load_trimesh_scene(path, ext, warnings)
         except Exception as exc:
             raise InputError(f"{path}: could not parse {ext} file ({type(exc).__name__}: {exc})") from exc
         try:
