@@ -10,7 +10,7 @@ DEBS   := libegl1 libgl1 libgl1-mesa-dri libllvm19 libx11-6 libxrender1 libxfixe
           libxcb1 libxext6 libsm6 libxxf86vm1
 DEMO   ?= out/demo
 
-.PHONY: setup system-deps demo test test-quick lint addon templates bench checkpoint figures heldout compare clean-demo
+.PHONY: setup system-deps demo test test-quick fuzz lint addon templates bench checkpoint figures heldout compare clean-demo
 
 setup: $(STAMP)
 
@@ -41,6 +41,14 @@ test: setup
 # The quick loop: everything but the tests marked slow (tests/conftest.py), under two minutes on 2 cores.
 test-quick: setup
 	$(PY) -m pytest -q -m "not slow"
+
+# Issue 22's long fuzz run: every reader of user files under >= 100,000 mutated inputs (tests/fuzz, Hypothesis,
+# deterministic), ~1 h on 2 cores; `make test` runs the same suite's quick form. The statistics it prints are
+# what docs/reliability.md reports. Real-world meshes join the seeds when ../shared/assets exists.
+REAL_ASSETS ?= $(shell test -d ../shared/assets && cd ../shared/assets && pwd)
+fuzz: setup
+	POLYSENSE_FUZZ=long POLYSENSE_REAL_ASSETS=$(REAL_ASSETS) $(PY) -m pytest -q -s -p no:cacheprovider \
+	  --hypothesis-show-statistics tests/fuzz
 
 LINTED := core generator model addon bench demo cli tests blend_templates
 lint: setup
