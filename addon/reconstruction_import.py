@@ -93,6 +93,11 @@ def import_mesh_ply(context, path: str | os.PathLike, collection, parent):
         os.fsencode(path).decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(f"{path}: the path is not valid UTF-8, which Blender's PLY importer cannot open") from None
+    # Blender's PLY importer reads header numbers with std::stoi and does not catch what it throws: a malformed
+    # count ('element vertex', an empty or 2^31+ one) aborts Blender itself. Our parser checks the header first.
+    header = gaussian_ply.read_ply_header(path)
+    if any(e.count > 2**31 - 1 for e in header.elements):
+        raise InputError(f"{path}: an element count of 2^31 or more, beyond what Blender's PLY importer reads")
     before = {o.session_uid for o in bpy.data.objects}
     try:
         result = bpy.ops.wm.ply_import(filepath=str(path))

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import mmap
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,8 @@ def parse_ply_header(head: bytes, path: str | os.PathLike = "<bytes>") -> PlyHea
             continue
         key = words[0]
         if key == "format":
-            if len(words) != 3 or words[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+            formats = ("ascii", "binary_little_endian", "binary_big_endian")
+            if len(words) != 3 or words[1] not in formats or not re.fullmatch(r"\d+(\.\d+)?", words[2]):
                 raise _fail(path, f"PLY header line {lineno}: bad format line {raw_line!r}")
             fmt = words[1]
         elif key in ("comment", "obj_info"):
