@@ -133,6 +133,7 @@ def _remove(objects) -> None:
 def run_addon(cases: int) -> None:
     from fuzz_seeds import camera_docs, gaussian_ply, mesh_files
     from test_fuzz_gaussian_ply import ply_files
+    from test_fuzz_meshes import _ply_edit
 
     from polysense.addon import ply_operators, reconstruction_import
     from polysense.core import gaussian_ply as gp
@@ -174,7 +175,9 @@ def run_addon(cases: int) -> None:
             files[name] = draw(json_text(cams))
         elif name == "gaussians.ply":
             files[name] = draw(ply_files())[0]
-        else:
+        else:  # Blender's own PLY importer: header counts edited (it aborts on what std::stoi throws), then bytes
+            if draw(st.booleans()):
+                files[name] = _ply_edit(draw, files[name])
             files[name] = draw(mutated_bytes(files[name], hot=300, max_ops=3))
         if draw(st.integers(0, 5)) == 0:
             del files[name]
@@ -227,14 +230,23 @@ def run_regressions(_: int) -> None:
     out.mkdir()
     (out / "gaussians.ply").write_bytes(seed)
     (out / "cameras.json").write_text(json.dumps(camera_docs()[0]))
-    (out / "mesh.ply").write_bytes(mesh_files()["mesh.ply"][:40])
-    before = blend_data()
-    try:
-        reconstruction_import.import_reconstruction(bpy.context, out)
-        raise AssertionError("a corrupt mesh.ply was imported")
-    except InputError as exc:
-        assert "mesh.ply: Blender's PLY importer failed" in str(exc), exc
-    assert blend_data() == before, "the blend data changed although the import failed"
+    good = mesh_files()["mesh.ply"]
+    cases = {  # mesh.ply -> what the InputError says
+        good[: good.index(b"end_header") + 30]: "mesh.ply: Blender's PLY importer failed",  # RuntimeError escaped
+        good[:40]: "PLY header has no 'end_header' line",
+        good.replace(b"element vertex 42", b"element \nex 42"): "bad element line",  # std::stoi: Blender aborted
+        good.replace(b"element face 80", b"element face 2147483648"): "an element count of 2^31",  # std::out_of_range
+        good.replace(b"binary_little_endian 1.0", b"binary_little_endian x"): "bad format line",
+    }
+    for data, message in cases.items():
+        (out / "mesh.ply").write_bytes(data)
+        before = blend_data()
+        try:
+            reconstruction_import.import_reconstruction(bpy.context, out)
+            raise AssertionError(f"a corrupt mesh.ply was imported ({message})")
+        except InputError as exc:
+            assert message in str(exc), exc
+        assert blend_data() == before, "the blend data changed although the import failed"
     print("REGRESSIONS_OK")
 
 
