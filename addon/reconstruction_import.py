@@ -82,6 +82,23 @@ def _mesh_material(color_attribute: str | None):
     return mat
 
 
+@contextlib.contextmanager
+def _utf8_path(path: Path):
+    """``path``, or, when it is not valid UTF-8 (Blender's string properties are), a symlink to it in a temporary
+    folder, removed afterwards."""
+    try:
+        os.fsencode(path).decode("utf-8")
+    except UnicodeDecodeError:
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="polysense_") as tmp:
+            link = Path(tmp) / "mesh.ply"
+            link.symlink_to(path.resolve())
+            yield link
+    else:
+        yield path
+
+
 def import_mesh_ply(context, path: str | os.PathLike, collection, parent):
     """Import a mesh PLY with Blender's own importer, then move it from the scene into ``collection``."""
     import bpy
@@ -89,10 +106,6 @@ def import_mesh_ply(context, path: str | os.PathLike, collection, parent):
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: mesh file not found")
-    try:
-        os.fsencode(path).decode("utf-8")
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: the path is not valid UTF-8, which Blender's PLY importer cannot open") from None
     # Blender's PLY importer reads header numbers with std::stoi and does not catch what it throws: a malformed
     # count ('element vertex', an empty or 2^31+ one) aborts Blender itself. Our parser checks the header first.
     header = gaussian_ply.read_ply_header(path)
@@ -100,7 +113,8 @@ def import_mesh_ply(context, path: str | os.PathLike, collection, parent):
         raise InputError(f"{path}: an element count of 2^31 or more, beyond what Blender's PLY importer reads")
     before = {o.session_uid for o in bpy.data.objects}
     try:
-        result = bpy.ops.wm.ply_import(filepath=str(path))
+        with _utf8_path(path) as readable:
+            result = bpy.ops.wm.ply_import(filepath=str(readable))
     except RuntimeError as exc:  # the operator reports a bad file as RuntimeError("Error: PLY Importer: ...")
         raise InputError(f"{path}: Blender's PLY importer failed ({str(exc).strip()})") from None
     new_objs = [o for o in bpy.data.objects if o.session_uid not in before]
