@@ -247,6 +247,13 @@ def run_regressions(_: int) -> None:
         except InputError as exc:
             assert message in str(exc), exc
         assert blend_data() == before, "the blend data changed although the import failed"
+    odd_out = folder / os.fsdecode(b"reconstruction-caf\xe9")  # a valid folder under a non-UTF-8 name was refused
+    odd_out.mkdir()
+    (odd_out / "gaussians.ply").write_bytes(seed)
+    (odd_out / "cameras.json").write_text(json.dumps(camera_docs()[0]))
+    (odd_out / "mesh.ply").write_bytes(good)
+    coll = reconstruction_import.import_reconstruction(bpy.context, odd_out)
+    assert any(o.type == "MESH" and o.name.startswith("Mesh") for o in coll.objects), list(coll.objects)
     print("REGRESSIONS_OK")
 
 
