@@ -15,7 +15,7 @@ SUBCOMMANDS = {
     "train": ("polysense.model.training.train", "train the reconstruction model"),
     "reconstruct": ("polysense.cli.reconstruct", "images -> gaussians.ply, mesh, cameras"),
     "eval": ("polysense.model.evaluation.evaluate", "evaluate a checkpoint on a dataset"),
-    "compare": ("polysense.model.evaluation.compare", "polysense against baselines: strict scores, time, stability"),
+    "compare": ("polysense.cli.compare", "polysense against baselines: strict scores, time, stability"),
 }
 
 

@@ -21,7 +21,8 @@ one marker per method x view count, the Pareto front), ``fscore_vs_views.png`` (
 with no result (crash, no model, empty or non-finite output) scores 0 in the means that count failures
 ("all runs") and is left out of the means over scored runs; both are reported.
 
-``--suite stability`` runs the stability suite instead (:mod:`polysense.model.evaluation.stability`).
+``--suite stability`` runs the stability suite instead (:mod:`polysense.model.evaluation.stability`). The
+command itself is ``polysense.cli.compare`` (it also generates the suite's datasets, which the model may not).
 """
 
 from __future__ import annotations
@@ -365,22 +366,3 @@ def environment() -> dict:
         except ImportError:
             env[name] = None
     return env
-
-
-def cli_main(argv: list[str] | None = None) -> int:
-    import tyro
-
-    cfg = tyro.cli(CompareConfig, args=argv, prog="polysense compare", description=__doc__.splitlines()[0])
-    try:
-        if cfg.suite == "stability":
-            from polysense.model.evaluation.stability import run_stability
-
-            summary = run_stability(cfg)
-            print((Path(cfg.out) / "stability.md").read_text())
-        else:
-            summary = run_compare(cfg)
-            print((Path(cfg.out) / "compare.md").read_text())
-    except ValueError as exc:
-        print(f"polysense compare: error: {exc}", file=sys.stderr)
-        return 2
-    return 0 if summary else 1

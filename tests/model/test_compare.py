@@ -123,10 +123,12 @@ def test_stability_conditions_cover_the_issue():
             "noise0.05", "offcentre_crop", "dark"} <= names  # fmt: skip
     assert all(c.source in S.SOURCES for c in S.CONDITIONS)
     rng = np.random.default_rng(0)
-    a, b = S._opposite_eyes(rng)
+    from polysense.cli import stability_data as SD
+
+    a, b = SD.opposite_eyes(rng)
     cos = np.dot(a[:2], b[:2]) / np.linalg.norm(a[:2]) / np.linalg.norm(b[:2])
     assert np.degrees(np.arccos(cos)) > 170
-    arc = np.array(S._arc_eyes(rng))
+    arc = np.array(SD.arc_eyes(rng))
     az = np.degrees(np.unwrap(np.arctan2(arc[:, 1], arc[:, 0])))
     assert len(arc) == 8 and az.max() - az.min() == pytest.approx(30.0)
 
@@ -140,10 +142,21 @@ def test_stability_suite_counts_failures_per_method_and_condition(tmp_path):
     for name, src in S.SOURCES.items():
         write_fake_dataset(data / name, ("box", "sphere"), views=src.views, size=32)
     cfg = _cfg(tmp_path, dataset=None, methods=("ball", "hull-gt"), suite="stability", suite_data=data, quick=True)
-    summary = S.run_stability(cfg)
+    summary = S.run_stability(cfg, {name: data / name for name in S.SOURCES})
     t = summary["by_method_condition"]
     assert len(summary["records"]) == len(S.CONDITIONS) * 2 * 2
     assert all(t[f"{m}|{c.name}"]["runs"] == 2 for m in cfg.methods for c in S.CONDITIONS)
     md = (cfg.out / "stability.md").read_text()
     assert "## Failures (n failed / n)" in md and "| hull-gt |" in md and " / 2 |" in md
     assert (cfg.out / "failure_rates.png").is_file()
+
+
+def test_cli(dataset, tmp_path, capsys):
+    from polysense.cli.compare import cli_main
+
+    out = tmp_path / "cli"
+    rc = cli_main(["--dataset", str(dataset), "--methods", "ball", "--views", "1", "--out", str(out), "--no-progress",
+                   "--points", "1024"])  # fmt: skip
+    assert rc == 0 and (out / "compare.md").is_file()
+    assert "polysense compare" in capsys.readouterr().out
+    assert cli_main(["--methods", "ball", "--out", str(out), "--no-progress"]) == 2  # no --dataset

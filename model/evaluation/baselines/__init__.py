@@ -49,7 +49,7 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("pixel", (), "polysense unmerged pixel-aligned Gaussians, pose-free"),
         MethodSpec("polysense", (), "polysense merged Gaussians, pose-free"),
         MethodSpec("polysense-oracle", ("world_from_cam",), "polysense merged Gaussians with GT relative poses"),
-        MethodSpec("hull", (), "visual hull of polysense's predicted masks with its registered poses"),
+        MethodSpec("hull", (), "visual hull of polysense's predicted masks with its estimated poses"),
     )
 }
 DEFAULT_METHODS = tuple(METHODS)

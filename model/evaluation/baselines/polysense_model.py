@@ -2,15 +2,17 @@
 :class:`polysense.model.reconstruction.reconstructor.Reconstructor`, and the pose-free visual hull built on its
 predictions.
 
-* ``polysense``: the merged Gaussians, pose-free (views registered by the model, consensus reference view);
+* ``polysense``: the merged Gaussians, pose-free (consensus reference view; the views the model places);
 * ``pixel``: the same run's unmerged pixel-aligned + query Gaussians, as ``polysense reconstruct --no-merge``
-  writes them: opacity >= 0.02, views registration could not place left out (``polysense eval``'s "pixel"
+  writes them: opacity >= 0.02, views the model does not place left out (``polysense eval``'s "pixel"
   column keeps every view's);
 * ``polysense-oracle``: the merged Gaussians with the ground-truth relative poses given (``cam0_from_cam``;
   ``polysense eval --oracle-poses``);
 * ``hull``: the visual hull (:mod:`.visual_hull`) of the model's predicted masks (foreground probability > 0.5,
-  at the model's pixel grid and predicted intrinsics) with its registered poses, views it could not place
-  left out; the cube is the merged Gaussians' bounds (2nd-98th percentile per axis, 10 % margin).
+  at the model's pixel grid and predicted intrinsics) with its estimated poses (``Result.cam0_from_cam``: the
+  network's for every view but the reference, which pose-free polysense does not place itself;
+  ``hull_all_views=False`` keeps only the views it places); the cube is the merged Gaussians' bounds (2nd-98th
+  percentile per axis, 10 % margin).
 
 Gaussians are scored through points drawn inside them (the evaluation protocol's ``"interior"`` sampling,
 :func:`polysense.model.evaluation.metrics.sample_gaussian_points`). Every output is in the reference view's
@@ -51,6 +53,9 @@ class PolysenseConfig:
     reference: str = "consensus"
     """Reconstructor option: the output frame's view ("consensus", the default, or "first")."""
     hull: HullConfig = HullConfig()
+    hull_all_views: bool = True
+    """``hull`` carves with every view at the network's estimated pose (pose-free polysense places only the
+    reference view and flags the others' poses as unreliable); False: only the views it places."""
 
 
 def _make_reconstructor(cfg: PolysenseConfig):
@@ -173,7 +178,7 @@ class PolysenseRunner:
         g = run.result.pixel_gaussians
         trusted = torch.as_tensor(np.asarray(run.result.view_trusted, bool))
         vi = g.view_index
-        placed = (vi < 0) | trusted[vi.clamp_min(0)]  # queries, and the views registration placed
+        placed = (vi < 0) | trusted[vi.clamp_min(0)]  # queries, and the views the model placed
         g = g.index(placed & (g.opacities >= UNMERGED_MIN_OPACITY))
         return self._output(
             run.result,
@@ -193,7 +198,7 @@ class PolysenseRunner:
             return BaselineOutput.failure("empty", "no Gaussians to size the hull's cube", frame="reference_camera")
         lo, hi = np.percentile(means, 2, axis=0), np.percentile(means, 98, axis=0)
         side = 1.2 * float((hi - lo).max())
-        t = np.asarray(r.view_trusted, bool)
+        t = np.ones(len(r.view_trusted), bool) if self.cfg.hull_all_views else np.asarray(r.view_trusted, bool)
         masks = np.asarray(r.fg_prob)[t] > 0.5
         pts, info = hull_points(
             masks,
@@ -205,7 +210,7 @@ class PolysenseRunner:
             views.seed,
         )
         carve_s = time.perf_counter() - t0
-        return self._wrap(
+        out = self._wrap(
             r,
             pts,
             None,
@@ -214,6 +219,12 @@ class PolysenseRunner:
             "reconstruct wall time minus the carve / consistency filter / merge stages, plus carving",
             hull=info,
         )
+        if self.cfg.hull_all_views:  # every view carved, at the network's pose where the model places none
+            out.status = "ok"
+            out.detail = (
+                f"all {len(t)} views at the network's poses ({int(np.sum(r.view_trusted))} placed by the model)"
+            )
+        return out
 
     def oracle(self, views: BaselineInput) -> BaselineOutput:
         views.require("world_from_cam")

@@ -1,5 +1,5 @@
 """Voxel visual hulls: ``hull-gt`` (ground-truth masks and poses, the classical oracle) and the carving core the
-pose-free ``hull`` (the model's predicted masks and registered poses, :mod:`.polysense_model`) shares.
+pose-free ``hull`` (the model's predicted masks and estimated poses, :mod:`.polysense_model`) shares.
 
 Carving: a voxel (its centre) survives when it projects onto foreground in every view whose image it lands
 in; a view whose image it does not land in (behind the camera or outside the frame) casts no vote, so an
