@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
+import torch
 import tyro
 
 from polysense.core import dataset_format, frames
@@ -152,7 +153,10 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
                          "shape_tags": list(meta.get("shape_tags", [])), "views": n, "view_ids": ids, "reference_view": ref,
                          "count_merged": len(result.gaussians), "count_pixel": len(result.pixel_gaussians), "alignment_scale": scale}  # fmt: skip
         # --- point-set scores for the three outputs
-        pixel = result.pixel_gaussians.index(result.pixel_gaussians.opacities >= 0.02)
+        # the pixel-aligned output as ``reconstruct --no-merge`` writes it: placed views and queries only
+        pg = result.pixel_gaussians
+        placed = torch.from_numpy(result.view_trusted)[pg.view_index.clamp_min(0)] | (pg.view_index < 0)
+        pixel = pg.index((pg.opacities >= 0.02) & placed)
         t0 = time.perf_counter()
         try:
             pred_mesh = result_mesh(result, cfg.reconstruct.mesh)
