@@ -64,28 +64,37 @@ def main() -> None:
                 seconds = time.perf_counter() - t0
                 v0 = ids[result.reference_view]
                 fg0 = np.isfinite(obj.depth_z[v0])
-                gt_corr = frames.depth_z_to_points_world(np.where(fg0, obj.depth_z[v0], 0.0), obj.K_px[v0],
-                                                         obj.world_from_cam[v0])[fg0]
+                gt_corr = frames.depth_z_to_points_world(
+                    np.where(fg0, obj.depth_z[v0], 0.0), obj.K_px[v0], obj.world_from_cam[v0]
+                )[fg0]
                 pred_corr = result.output.points_cam0[0, 0].double().cpu().numpy()[fg0]
                 rng = np.random.default_rng([0, zlib.crc32(obj.uid.encode()), n])
                 pts, _ = M.sample_gaussian_points(result.gaussians, 16384, rng)
                 row = {"seconds": seconds, "count": len(result.gaussians)}
-                for key, sim in (("strict", M.umeyama(pred_corr, gt_corr)),
-                                 ("icp", M.align_prediction(pred_corr, gt_corr, pts, gt_pts))):
+                for key, sim in (
+                    ("strict", M.umeyama(pred_corr, gt_corr)),
+                    ("icp", M.align_prediction(pred_corr, gt_corr, pts, gt_pts)),
+                ):
                     f = M.chamfer_fscore(M.apply_similarity(sim, pts), gt_pts, size)
                     row[key] = (f["fscore@0.05"], f["fscore@0.02"])
                 rows[name][n].append(row)
         print(obj_dir.name, flush=True)
     print(f"{len(objs)} objects of {args.dataset}")
-    print("| pose-free | " + " | ".join(f"{n} views: strict F@.05 / F@.02 (ICP F@.05), s, count" for n in args.views) + " |")
+    print(
+        "| pose-free | "
+        + " | ".join(f"{n} views: strict F@.05 / F@.02 (ICP F@.05), s, count" for n in args.views)
+        + " |"
+    )
     print("|---|" + "---|" * len(args.views))
     for name in variants:
         cells = []
         for n in args.views:
             r = rows[name][n]
             s = np.mean([x["strict"] for x in r], axis=0)
-            cells.append(f"{s[0]:.3f} / {s[1]:.3f} ({np.mean([x['icp'][0] for x in r]):.3f}), "
-                         f"{np.mean([x['seconds'] for x in r]):.2f} s, {np.mean([x['count'] for x in r]):.0f}")
+            cells.append(
+                f"{s[0]:.3f} / {s[1]:.3f} ({np.mean([x['icp'][0] for x in r]):.3f}), "
+                f"{np.mean([x['seconds'] for x in r]):.2f} s, {np.mean([x['count'] for x in r]):.0f}"
+            )
         print(f"| {name} | " + " | ".join(cells) + " |")
 
 
