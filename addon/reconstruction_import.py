@@ -41,10 +41,16 @@ def datablock_rollback():
 
 def read_cameras_json(path: str | os.PathLike) -> list[dict]:
     """Parse ``cameras.json`` (polysense.core.dataset_format) -> views with ``K`` [3,3], ``world_from_cam``
-    [4,4] (OpenCV), width, height, checked for what the importer needs."""
+    [4,4] (OpenCV), width, height, checked for what the importer needs. A reconstruction's ``placed_views``
+    (pose-free: the reference view alone) limits the views to those the reconstruction placed."""
     try:
         out = []
-        for i, v in enumerate(dataset_format.parse_camera_file(Path(path), json.loads(Path(path).read_text()))):
+        data = json.loads(Path(path).read_text())
+        placed = data.get("placed_views") if isinstance(data, dict) else None
+        keep = None if not isinstance(placed, list) else {int(i) for i in placed if isinstance(i, int)}
+        for i, v in enumerate(dataset_format.parse_camera_file(Path(path), data)):
+            if keep is not None and i not in keep:
+                continue
             if v.camera is None:
                 raise ValueError(f"view {i}: no K, width or height")
             K, world_from_cam = v.camera.K_px, v.world_from_cam

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
@@ -150,3 +151,18 @@ def test_bundled_wheel_carries_only_what_blender_runs(tmp_path):
     assert parts == {"core", "addon", "model"}, parts
     assert not [n for n in names if "/evaluation/" in n or n.endswith(("build_extension.py", ".safetensors"))]
     assert not [n for n in names if n.endswith("entry_points.txt")]
+
+
+def test_reconstruction_cameras_keep_only_the_placed_views(tmp_path):
+    """A pose-free reconstruction's cameras.json lists placed_views; the importer brings in only those."""
+    from polysense.addon.reconstruction_import import read_cameras_json
+    from polysense.core import dataset_format
+    from polysense.core.cameras import Camera
+
+    cams = [Camera(np.diag([50.0, 50.0, 1.0]) + np.array([[0, 0, 32], [0, 0, 32], [0, 0, 0]]), np.eye(4), 64, 64)] * 3
+    data = dataset_format.cameras_json(cams, {}, extra={"reference_view": 1, "placed_views": [1]})
+    (tmp_path / "cameras.json").write_text(json.dumps(data))
+    assert len(read_cameras_json(tmp_path / "cameras.json")) == 1
+    del data["placed_views"]
+    (tmp_path / "cameras.json").write_text(json.dumps(data))
+    assert len(read_cameras_json(tmp_path / "cameras.json")) == 3
