@@ -145,6 +145,9 @@ def _material_from_trimesh(
             metallic = _factor(mat.metallicFactor, 0.0, f"{label}: metallic factor", warnings)
         if getattr(mat, "roughnessFactor", None) is not None:
             roughness = _factor(mat.roughnessFactor, 0.6, f"{label}: roughness factor", warnings)
+        if img is not None and not callable(getattr(img, "convert", None)):  # a glTF 'texture' that is no image
+            warnings.append(f"{label}: base colour texture is a {type(img).__name__}, not an image: flat colour used")
+            img = None
         if img is not None and getattr(visual, "uv", None) is not None:
             from PIL import Image
 
