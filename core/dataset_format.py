@@ -266,16 +266,25 @@ def _manifest(root: Path) -> list[tuple[str, Path]]:
     return out
 
 
+def _is_dir(path: Path, manifest: Path) -> bool:
+    try:
+        return path.is_dir()
+    except OSError as exc:  # a dir the OS cannot even look up (ENAMETOOLONG, ...)
+        raise InputError(f"{manifest}: a record's dir is not a usable path ({exc.strerror})") from None
+
+
 def finished_uids(root: str | os.PathLike) -> set[str]:
     """uids listed in the manifest whose folder exists (the only objects a reader should trust)."""
-    return {uid for uid, d in _manifest(Path(root)) if d.is_dir()}
+    root = Path(root)
+    return {uid for uid, d in _manifest(root) if _is_dir(d, root / "manifest.jsonl")}
 
 
 def list_objects(root: str | os.PathLike) -> list[Path]:
     """Finished object folders of a dataset, in manifest order (duplicates from reruns collapsed)."""
+    root = Path(root)
     seen, out = set(), []
-    for uid, d in _manifest(Path(root)):
-        if uid not in seen and d.is_dir():
+    for uid, d in _manifest(root):
+        if uid not in seen and _is_dir(d, root / "manifest.jsonl"):
             seen.add(uid)
             out.append(d)
     return out
