@@ -78,7 +78,7 @@ def weights_files(draw) -> tuple[bytes, bool]:
                                                           [a, len(body) + 8], [-8, b], [a, "x"])))  # fmt: skip
         elif op == "drop":
             header.pop(name, None)
-        elif op == "rename":
+        elif op == "rename" and name in header:
             header[name + ".renamed"] = header.pop(name)
         elif op == "add":
             header["extra.weight"] = {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}

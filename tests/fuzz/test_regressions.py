@@ -165,6 +165,29 @@ def test_obj_with_a_corrupt_texture_loads_flat(tmp_path):
     assert any("material_0.png' does not decode" in w for w in asset.warnings), asset.warnings
 
 
+def _glb_with(edit) -> bytes:
+    data = mesh_files()["mesh.glb"]
+    (n,) = struct.unpack_from("<I", data, 12)
+    doc = json.loads(data[20 : 20 + n])
+    edit(doc)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + data[20 + n :]
+    return b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body
+
+
+def test_glb_whose_texture_is_not_an_image_loads_flat(tmp_path):
+    """'baseColorTexture': true (long run, on Duck.glb) reached the material code as a bool: AttributeError."""
+    from polysense.generator.sources import load_file_asset
+
+    def edit(doc):
+        doc["materials"][0].setdefault("pbrMetallicRoughness", {})["baseColorTexture"] = True
+
+    asset = load_file_asset(_write(tmp_path / "duck.glb", _glb_with(edit)))
+    assert asset.parts[0].material.texture_rgb is None
+    assert any("not an image" in w for w in asset.warnings), asset.warnings
+
+
 def test_fbx_declaring_a_huge_property_count_is_refused_before_blender(tmp_path):
     """Nine bytes deleted after an FBX header made Blender's parser allocate [None] * 3 x 10^8 (23 GiB and the
     OOM killer); check_fbx_structure refuses it from the record header. Plain Python: no Blender needed."""
@@ -358,6 +381,16 @@ def _png_8x5() -> bytes:
     from fuzz_seeds import pil_bytes
 
     return pil_bytes(np.zeros((5, 8, 4), np.uint8), "RGBA", "PNG")
+
+
+def test_manifest_dir_too_long_for_the_os(tmp_path):
+    """A manifest dir of 5,000 characters (long run): Path.is_dir raised OSError ENAMETOOLONG."""
+
+    def long_dir(files):
+        files["manifest.jsonl"] = json.dumps({"uid": "x", "dir": "[" * 5000}).encode() + b"\n"
+
+    with pytest.raises(InputError, match=r"manifest.jsonl: a record's dir is not a usable path \(File name too long"):
+        _load(_dataset(tmp_path, long_dir))
 
 
 def test_manifest_line_torn_inside_utf8_is_skipped(tmp_path):
