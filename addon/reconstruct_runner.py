@@ -114,9 +114,7 @@ def run_in_process(
             progress(stage, float(fraction))
 
     try:
-        return dict(
-            reconstruct_files(list(image_paths), out_dir, options.to_config(), progress=on_progress)
-        )
+        return dict(reconstruct_files(list(image_paths), out_dir, options.to_config(), progress=on_progress))
     except ReconstructError:
         raise
     except Exception as exc:
