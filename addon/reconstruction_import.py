@@ -114,9 +114,15 @@ def import_mesh_ply(context, path: str | os.PathLike, collection, parent):
         raise InputError(f"{path}: mesh file not found")
     # Blender's PLY importer reads header numbers with std::stoi and does not catch what it throws: a malformed
     # count ('element vertex', an empty or 2^31+ one) aborts Blender itself. Our parser checks the header first.
+    # It also allocates what the header's counts declare before reading: 'element face 10000000' in a 2 KiB file
+    # took 5 GiB. The counts must fit in the bytes the file has.
     header = gaussian_ply.read_ply_header(path)
     if any(e.count > 2**31 - 1 for e in header.elements):
         raise InputError(f"{path}: an element count of 2^31 or more, beyond what Blender's PLY importer reads")
+    need, have = gaussian_ply.min_body_bytes(header), path.stat().st_size - header.body_offset
+    if need > have:
+        counts = ", ".join(f"{e.count} {e.name}" for e in header.elements)
+        raise InputError(f"{path}: the header declares {counts} (at least {need} bytes) but {have} bytes follow it")
     before = {o.session_uid for o in bpy.data.objects}
     try:
         with _utf8_path(path) as readable:

@@ -146,6 +146,20 @@ def parse_ply_header(head: bytes, path: str | os.PathLike = "<bytes>") -> PlyHea
     return PlyHeader(fmt, tuple(elements), tuple(comments), body_offset)
 
 
+def min_body_bytes(header: PlyHeader) -> int:
+    """The fewest body bytes the header's element counts need: binary rows of their fixed-size properties plus
+    one byte per list (its count), ASCII rows of two characters per property ("0 "). A file shorter than its
+    header's body start plus this is truncated or lies about its counts."""
+    total = 0
+    for el in header.elements:
+        if header.format == "ascii":
+            row = 2 * len(el.properties)
+        else:
+            row = sum(1 if code == "list" else np.dtype(code).itemsize for _, code in el.properties)
+        total += el.count * row
+    return total
+
+
 def read_ply_header(path: str | os.PathLike) -> PlyHeader:
     """Read and parse the header of the PLY at ``path``."""
     with open(path, "rb") as f:
