@@ -231,12 +231,16 @@ def run_regressions(_: int) -> None:
     (out / "gaussians.ply").write_bytes(seed)
     (out / "cameras.json").write_text(json.dumps(camera_docs()[0]))
     good = mesh_files()["mesh.ply"]
+    body = good.index(b"end_header\n") + len(b"end_header\n")
+    bad_face = good[: body + 42 * 12] + b"\x00" + good[body + 42 * 12 + 1 :]  # the first face has 0 corners
     cases = {  # mesh.ply -> what the InputError says
-        good[: good.index(b"end_header") + 30]: "mesh.ply: Blender's PLY importer failed",  # RuntimeError escaped
+        bad_face: "mesh.ply: Blender's PLY importer failed",  # its RuntimeError escaped
+        good[: good.index(b"end_header") + 30]: "(at least 584 bytes) but 19 bytes follow it",
         good[:40]: "PLY header has no 'end_header' line",
         good.replace(b"element vertex 42", b"element \nex 42"): "bad element line",  # std::stoi: Blender aborted
         good.replace(b"element face 80", b"element face 2147483648"): "an element count of 2^31",  # std::out_of_range
         good.replace(b"binary_little_endian 1.0", b"binary_little_endian x"): "bad format line",
+        good.replace(b"element face 80", b"element face 10000000"): "declares 42 vertex, 10000000 face",  # 5 GiB
     }
     for data, message in cases.items():
         (out / "mesh.ply").write_bytes(data)

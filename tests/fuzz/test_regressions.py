@@ -402,13 +402,22 @@ def test_manifest_line_torn_inside_utf8_is_skipped(tmp_path):
     assert len(_load(_dataset(tmp_path, torn))) == 1
 
 
+def test_ply_body_bytes_a_header_needs():
+    """The lower bound the add-on checks before Blender's PLY importer allocates what a header declares."""
+    head = b"ply\nformat binary_little_endian 1.0\nelement vertex 42\nproperty float x\nproperty float y\n"
+    head += b"property float z\nelement face 10000000\nproperty list uchar int vertex_indices\nend_header\n"
+    assert gp.min_body_bytes(gp.parse_ply_header(head)) == 42 * 12 + 10_000_000 * 1
+
+
 # --- the add-on (Blender) ---------------------------------------------------------------------------------------
 
 
 @pytest.mark.blender
 def test_addon_regressions(tmp_path):
     """In bpy: a 0-Gaussian PLY (KeyError: an empty mesh has no position attribute), a non-UTF-8 file name
-    (TypeError from bpy's name), a corrupt mesh.ply in a reconstruction folder (Blender's RuntimeError escaped)."""
+    (TypeError from bpy's name), a corrupt mesh.ply in a reconstruction folder (Blender's RuntimeError escaped;
+    a malformed header count aborted Blender; 'element face 10000000' in 2 KiB took 5 GiB), a valid folder
+    under a non-UTF-8 name (refused)."""
     from conftest import require
 
     require("bpy")
