@@ -59,7 +59,9 @@ def read_cameras_json(path: str | os.PathLike) -> list[dict]:
                 raise ValueError(f"view {i}: K {K.shape}, world_from_cam {world_from_cam.shape}, size {width}x{height}")
             if not (np.all(np.isfinite(K)) and np.all(np.isfinite(world_from_cam))) or K[0, 0] <= 0:
                 raise ValueError(f"view {i}: non-finite values or fx <= 0")
-            out.append({"K": K, "world_from_cam": world_from_cam, "width": width, "height": height, "name": v.name})
+            out.append(
+                {"K": K, "world_from_cam": world_from_cam, "width": width, "height": height, "name": v.name, "index": i}
+            )
     except InputError:  # parse_camera_file names the file and the problem
         raise
     except (OSError, KeyError, TypeError, ValueError, RecursionError) as exc:
@@ -169,6 +171,7 @@ def add_cameras(views: list[dict], collection, parent) -> list:
         obj.matrix_basis = _matrix(frames.world_from_cam_cv_to_gl(v["world_from_cam"]))
         obj["polysense_width_px"], obj["polysense_height_px"] = v["width"], v["height"]
         obj["polysense_K_px"] = np.asarray(v["K"]).ravel().tolist()
+        obj["polysense_view"] = int(v.get("index", i))  # the input view this camera belongs to
         collection.objects.link(obj)
         objs.append(obj)
     return objs

@@ -315,7 +315,8 @@ def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *imag
         meshes = [o for o in objs if o.type == "MESH" and o.name.startswith("Mesh")]
         n = len(gauss.data.vertices)
         assert 100 <= n <= 20000, n
-        assert len(cams) == len(images), (len(cams), len(images))
+        # known poses place every view; pose-free only the reference view (cameras.json placed_views)
+        assert len(cams) == (len(images) if "known_poses" in mode else 1), (mode, len(cams), len(images))
         if meshes:
             assert len(meshes[0].data.polygons) > 10 and len(meshes[0].data.color_attributes) >= 1
         mesh_expected = os.path.isfile(os.path.join(s.output_dir, "mesh.ply"))
@@ -326,7 +327,8 @@ def check_reconstruct_e2e(zip_path, out_root, checkpoint, external_python, *imag
         with open(os.path.join(s.output_dir, "cameras.json")) as f:
             ref = json.load(f)["reference_view"]  # the output frame's camera (0 with known poses)
         assert ref == 0 or "known_poses" not in mode, ref
-        cam0 = np.asarray(sorted(cams, key=lambda o: o.name)[ref].matrix_basis)[:3, 3]
+        (cam_ref,) = [o for o in cams if o["polysense_view"] == ref]  # cameras keep their input index
+        cam0 = np.asarray(cam_ref.matrix_basis)[:3, 3]
         dist = np.linalg.norm(np.median(pos, 0) - cam0)
         assert np.abs(cam0).max() < 1e-5, f"the reference camera should sit at the reconstruction origin, got {cam0}"
         assert 1e-3 < extent.max() < 100 and 1e-3 < dist < 100, (extent, dist)
