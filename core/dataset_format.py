@@ -124,6 +124,12 @@ def read_camera_file(path: str | os.PathLike) -> list[CameraView]:
     return parse_camera_file(path, data)
 
 
+#: Largest magnitude of a pose or intrinsics entry: far beyond any real camera (UTM coordinates are ~1e7 m, focal
+#: lengths ~1e4 px), small enough that the products the model takes stay inside float32 (an fx of 1e308 became an
+#: infinite focal_frac in a training item).
+_MAX_CAMERA_VALUE = 1e9
+
+
 def _numbers(path: Path, where: str, value, shape: tuple[int, ...]) -> np.ndarray:
     """``value`` (nested JSON lists) as a finite float64 array of ``shape``, or InputError."""
     flat, stack = [], [value]
@@ -143,6 +149,8 @@ def _numbers(path: Path, where: str, value, shape: tuple[int, ...]) -> np.ndarra
         raise InputError(f"{path}: {where} has shape {list(arr.shape)}, expected {list(shape)}")
     if not np.isfinite(arr).all():
         raise InputError(f"{path}: {where} holds NaN or infinite values")
+    if np.abs(arr).max(initial=0.0) > _MAX_CAMERA_VALUE:
+        raise InputError(f"{path}: {where} holds values beyond {_MAX_CAMERA_VALUE:g} (a corrupt or misread file)")
     return arr
 
 
@@ -172,8 +180,9 @@ def _strings(path: Path, where: str, value) -> dict[str, str]:
 def parse_camera_file(path: Path, data: object) -> list[CameraView]:
     """:func:`read_camera_file` on already decoded JSON (``path`` only names the file in errors).
 
-    Every pose is a finite [4,4] array, every K a finite [3,3] with positive focal lengths, every size a
-    positive whole number, every file map strings to strings; anything else raises InputError."""
+    Every pose is a finite [4,4] array, every K a finite [3,3] with positive focal lengths (entries at most 1e9 in
+    magnitude), every size a positive whole number, every file map strings to strings; anything else raises
+    InputError."""
     if isinstance(data, dict) and isinstance(data.get("views"), list):  # polysense cameras.json
         out = []
         for k, v in enumerate(data["views"]):
