@@ -51,6 +51,14 @@ def _join(header: dict, body: bytes, pad: int = 0) -> bytes:
     return struct.pack("<Q", len(text)) + text + body
 
 
+def _intact(entry) -> bool:
+    """A header entry this strategy can still edit (earlier JSON edits may have scrambled it)."""
+    if not isinstance(entry, dict) or not isinstance(entry.get("shape"), list):
+        return False
+    offsets = entry.get("data_offsets")
+    return isinstance(offsets, list) and len(offsets) == 2 and all(type(x) is int for x in offsets)
+
+
 @st.composite
 def weights_files(draw) -> tuple[bytes, bool]:
     """(safetensors bytes, whether they are the seed unchanged)."""
@@ -62,10 +70,12 @@ def weights_files(draw) -> tuple[bytes, bool]:
     for _ in range(draw(st.integers(0, 2))):
         changed = True
         name = draw(st.sampled_from(names))
-        entry = header.get(name)
         op = draw(st.sampled_from(("dtype", "shape", "offsets", "drop", "rename", "add", "nan", "metadata", "json")))
-        if entry is None and op in ("dtype", "shape", "offsets", "nan"):
-            continue
+        if not isinstance(header, dict):  # an earlier JSON edit replaced the whole header
+            break
+        entry = header.get(name)
+        if op in ("dtype", "shape", "offsets", "nan") and not _intact(entry):
+            continue  # dropped, renamed or scrambled by an earlier edit
         if op == "dtype":
             entry["dtype"] = draw(st.sampled_from(DTYPES))
         elif op == "shape":
@@ -84,7 +94,7 @@ def weights_files(draw) -> tuple[bytes, bool]:
             header["extra.weight"] = {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]}
         elif op == "nan":
             a, b = entry["data_offsets"]
-            if b - a >= 4 and entry["dtype"] == "F32":
+            if b - a >= 4 and entry.get("dtype") == "F32" and 0 <= a and b <= len(body):
                 pos = a + 4 * draw(st.integers(0, (b - a) // 4 - 1))
                 body[pos : pos + 4] = np.float32(draw(st.sampled_from(ODD_FLOATS))).tobytes()
         elif op == "metadata":

@@ -312,10 +312,12 @@ def _cameras(edit) -> bytes:
         (_cameras(lambda d: d["views"][0]["K"][0].__setitem__(0, float("nan"))), "K holds NaN"),
         (_cameras(lambda d: d["views"][0].__setitem__("width", 1e400)), "width is 'inf'"),  # OverflowError escaped
         (_cameras(lambda d: d["views"][0]["files"].__setitem__("rgb", "a\x00b.png")), "files must map names"),
+        (_cameras(lambda d: d["views"][0]["K"][0].__setitem__(0, 1e308)), "K holds values beyond 1e"),  # inf focal
     ],
 )
 def test_camera_file_errors(tmp_path, data, message):
-    """Each of these escaped as RecursionError / AttributeError / OverflowError, or returned NaN or [3,4] poses."""
+    """Each of these escaped as RecursionError / AttributeError / OverflowError, or returned NaN or [3,4] poses, or
+    (fx = 1e308, long run) an infinite focal_frac in a training item."""
     path = _write(tmp_path / "cameras.json", data)
     with pytest.raises(InputError, match=message):
         dataset_format.read_camera_file(path)
