@@ -21,7 +21,6 @@ import collections
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -35,14 +34,16 @@ from fuzz_support import (  # noqa: E402
     json_text,
     mutated_bytes,
     odd_name,
+    remove_scratch,
     run_reader,
+    scratch_dir,
 )
 from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from polysense.core.errors import InputError  # noqa: E402
 
-ROOT = Path(os.environ.get("POLYSENSE_FUZZ_WORK") or tempfile.mkdtemp(prefix="polysense-fuzz-bpy-"))
+ROOT = Path(os.environ.get("POLYSENSE_FUZZ_WORK") or scratch_dir("bpy"))
 WORK = ROOT / "work"
 
 
@@ -266,4 +267,5 @@ if __name__ == "__main__":
     {"fbx": run_fbx, "addon": run_addon, "regressions": run_regressions}[mode](n)
     print("FUZZ_SUMMARY " + json.dumps({"mode": mode, "cases": sum(OUTCOMES.values()), **OUTCOMES}))
     sys.stdout.flush()
+    remove_scratch()
     os._exit(0)  # skip bpy's atexit teardown (slow, and irrelevant here)

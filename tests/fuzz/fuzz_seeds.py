@@ -10,12 +10,12 @@ from __future__ import annotations
 import functools
 import io
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+from fuzz_support import scratch_dir
 
-SEED_DIR = Path(tempfile.mkdtemp(prefix="polysense-fuzz-seeds-"))
+SEED_DIR = scratch_dir("seeds")
 
 
 def real_assets() -> Path | None:

@@ -299,6 +299,32 @@ def odd_name(stem: str, suffix: str, kind: str) -> str:
 NAME_KINDS = st.sampled_from(("plain", "plain", "unicode", "non-utf8"))
 
 
+_SCRATCH: Path | None = None
+
+
+def scratch_dir(name: str) -> Path:
+    """A folder for one test module's cases, under one temporary root removed when the process exits."""
+    global _SCRATCH
+    if _SCRATCH is None:
+        import atexit
+        import shutil
+        import tempfile
+
+        _SCRATCH = Path(tempfile.mkdtemp(prefix="polysense-fuzz-"))
+        atexit.register(shutil.rmtree, _SCRATCH, ignore_errors=True)
+    folder = _SCRATCH / name
+    folder.mkdir(exist_ok=True)
+    return folder
+
+
+def remove_scratch() -> None:
+    """Remove the scratch root now (for a process that leaves through os._exit, which skips atexit)."""
+    import shutil
+
+    if _SCRATCH is not None:
+        shutil.rmtree(_SCRATCH, ignore_errors=True)
+
+
 def fresh_folder(work: Path, name: str) -> Path:
     """``work/name``, empty, with everything an earlier case left under ``work`` removed."""
     import shutil

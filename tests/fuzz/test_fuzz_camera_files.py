@@ -13,8 +13,6 @@ positive integer sizes, and the unmutated seeds must read back as the cameras wr
 from __future__ import annotations
 
 import json
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,6 +26,7 @@ from fuzz_support import (
     json_text,
     odd_name,
     run_reader,
+    scratch_dir,
 )
 from hypothesis import given
 from hypothesis import strategies as st
@@ -38,7 +37,7 @@ from polysense.core.cameras import Camera
 from polysense.model.reconstruction.known_poses import read_world_from_cam
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-cams-"))
+WORK = scratch_dir("cams")
 
 
 @st.composite

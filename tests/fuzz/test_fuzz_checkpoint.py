@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -29,12 +28,13 @@ from fuzz_support import (
     mutated_json,
     odd_name,
     run_reader,
+    scratch_dir,
 )
 from hypothesis import given
 from hypothesis import strategies as st
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-ckpt-"))
+WORK = scratch_dir("ckpt")
 DTYPES = ("F16", "BF16", "F64", "I64", "I32", "I8", "U8", "BOOL", "F8_E4M3", "XX", 3)
 HEADER_LENGTHS = (0, 1, 2, 7, 2**40, 2**63, 100_000_001)
 ODD_FLOATS = (np.nan, np.inf, -np.inf, 3.4e38)

@@ -12,8 +12,6 @@ format says so (depth may be +inf on background, never NaN) and training items d
 from __future__ import annotations
 
 import io
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,12 +26,13 @@ from fuzz_support import (
     mutated_bytes,
     odd_name,
     run_reader,
+    scratch_dir,
 )
 from hypothesis import given
 from hypothesis import strategies as st
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-data-"))
+WORK = scratch_dir("data")
 VIEW_FILES = ("rgb/0000.png", "rgb/0001.png", "depth/0000.exr", "depth/0001.exr", "normal/0000.exr",
               "mask/0000.png", "points/surface.npz")  # fmt: skip
 

@@ -10,7 +10,6 @@ the header. A result must equal the slow reference twin's, hold no NaN or inf, g
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ from fuzz_support import (
     mutated_bytes,
     odd_name,
     run_reader,
+    scratch_dir,
     write_case,
 )
 from hypothesis import given
@@ -32,7 +32,7 @@ from polysense.addon.gaussian_object import display_fields
 from polysense.core import gaussian_ply as gp
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-ply-"))
+WORK = scratch_dir("ply")
 PLY_TYPES = ("char", "uchar", "short", "ushort", "int", "uint", "float", "double", "int8", "float64", "float16",
              "list uchar int", "list int float")  # fmt: skip
 COUNTS = (0, 1, 5, 7, 12, 10**7, 2**31, 2**32 + 6, 2**64, 10**30)

@@ -12,9 +12,6 @@ in [0, 1] with an optional [H,W] alpha in [0, 1], never NaN.
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-
 import numpy as np
 import pytest
 from fuzz_seeds import exr_bytes, pil_bytes, png_bytes
@@ -26,6 +23,7 @@ from fuzz_support import (
     mutated_bytes,
     odd_name,
     run_reader,
+    scratch_dir,
     write_case,
 )
 from hypothesis import given
@@ -35,7 +33,7 @@ from polysense.core import exr_io
 from polysense.core.image_io import linear_to_srgb, load_image
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-img-"))
+WORK = scratch_dir("img")
 LAYOUTS = ("png_L", "png_LA", "png_RGB", "png_RGBA", "png_P", "png_P_trns", "png_1", "pypng", "tiff_I16",
            "tiff_F", "jpeg_L", "jpeg_RGB", "jpeg_CMYK", "bmp_RGB", "webp_RGBA", "exr_RGB", "exr_RGBA", "exr_Y",
            "exr_Z", "exr_YA")  # fmt: skip

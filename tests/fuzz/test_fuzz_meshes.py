@@ -15,8 +15,6 @@ from __future__ import annotations
 import json
 import re
 import struct
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,6 +29,7 @@ from fuzz_support import (
     mutated_json,
     odd_name,
     run_reader,
+    scratch_dir,
 )
 from hypothesis import given
 from hypothesis import strategies as st
@@ -39,7 +38,7 @@ from polysense.generator.asset import MATERIAL_CATEGORIES, ObjectAsset
 from polysense.generator.sources import load_file_asset
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-mesh-"))
+WORK = scratch_dir("mesh")
 ODD_NUMBERS = ("nan", "inf", "-inf", "1e309", "-1e309", "3e38", "1e-320", "-0", "0", "99999999", "-5", "1.5.5", "")
 COUNTS = (0, 1, 43, 81, 10**7, 2**31, 2**32 - 1)
 

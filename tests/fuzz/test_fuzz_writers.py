@@ -10,17 +10,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
-from fuzz_support import fuzz_settings
+from fuzz_support import fuzz_settings, scratch_dir
 from hypothesis import event, given
 from hypothesis import strategies as st
 
 pytestmark = pytest.mark.slow  # the quick form is a few seconds to a minute: make test runs it, test-quick not
-WORK = Path(tempfile.mkdtemp(prefix="polysense-fuzz-writers-"))
+WORK = scratch_dir("writers")
 
 CHILD = r"""
 import sys, numpy as np
