@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from polysense.core.atomic_write import atomic_path
 from polysense.core.errors import InputError
 
 #: Degree-0 real spherical harmonic constant.
@@ -410,23 +411,17 @@ def read_gaussian_ply_reference(path: str | os.PathLike) -> GaussianPlyData:
 
 
 def _atomic_write(path: Path, header: bytes, dtype: np.dtype, n: int, columns: list[tuple[str, np.ndarray]]) -> None:
-    """Write header + N rows of ``dtype`` filled from ``columns`` in ~1 MiB chunks, via a temp file + rename."""
+    """Write header + N rows of ``dtype`` filled from ``columns`` in ~1 MiB chunks (atomically: core/atomic_write)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     step = max(1, (1 << 20) // max(1, dtype.itemsize))
     buf = np.empty(min(n, step), dtype=dtype)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(header)
-            for lo in range(0, n, step):
-                chunk = buf[: min(step, n - lo)]
-                for name, col in columns:
-                    chunk[name] = col[lo : lo + step]
-                chunk.tofile(f)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(header)
+        for lo in range(0, n, step):
+            chunk = buf[: min(step, n - lo)]
+            for name, col in columns:
+                chunk[name] = col[lo : lo + step]
+            chunk.tofile(f)
 
 
 def write_gaussian_ply_data(path: str | os.PathLike, data: GaussianPlyData) -> Path:

@@ -240,15 +240,15 @@ def check_reconstruction_import(zip_path, out_dir, bad_dir):
     np.testing.assert_allclose(np.asarray(gauss.matrix_world), frames.BLENDER_FROM_CAM_CV, atol=1e-6)
     scene = bpy.context.scene
     for cam, v in zip(sorted(cams, key=lambda c: c.name), views):
-        K, w2c, W, H = np.array(v["K"]), np.array(v["world_from_cam"]), v["width"], v["height"]
+        K, world_from_cam, W, H = np.array(v["K"]), np.array(v["world_from_cam"]), v["width"], v["height"]
         assert cam.data.sensor_fit == "HORIZONTAL"
         np.testing.assert_allclose(cam.data.lens, K[0, 0] / W * cam.data.sensor_width, rtol=1e-6)
         np.testing.assert_allclose([cam.data.shift_x, cam.data.shift_y], [(W / 2 - K[0, 2]) / W, (K[1, 2] - H / 2) / W],
                                    atol=1e-7)  # fmt: skip
-        expected = frames.BLENDER_FROM_CAM_CV @ frames.world_from_cam_cv_to_gl(w2c)
+        expected = frames.BLENDER_FROM_CAM_CV @ frames.world_from_cam_cv_to_gl(world_from_cam)
         np.testing.assert_allclose(np.asarray(cam.matrix_world), expected, atol=1e-5)
         scene.render.resolution_x, scene.render.resolution_y = W, H
-        cam_from_world = frames.invert_rigid(w2c)
+        cam_from_world = frames.invert_rigid(world_from_cam)
         p_cam = pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
         uv_K = frames.project_points_cv(p_cam, K)
         uv_bl = np.array([tuple(world_to_camera_view(scene, cam, gauss.matrix_world @ Vector(p)))[:2] for p in pts])

@@ -149,9 +149,9 @@ def _synthetic_reconstruction(out_dir: Path, rng: np.random.Generator) -> None:
     views = []
     for i, (yaw, w, h, cx_off) in enumerate([(0.0, 64, 48, 0.0), (0.5, 64, 64, 3.0), (-0.6, 48, 64, -2.5)]):
         eye = centre_cv + 2.0 * np.array([np.sin(yaw), 0.0, -np.cos(yaw)])
-        w2c = frames.look_at_world_from_cam_cv(eye, centre_cv, up_world=(0.0, -1.0, 0.0))
+        world_from_cam = frames.look_at_world_from_cam_cv(eye, centre_cv, up_world=(0.0, -1.0, 0.0))
         K = np.array([[50.0 + 5 * i, 0, w / 2 + cx_off], [0, 50.0 + 5 * i, h / 2 - cx_off], [0, 0, 1]])
-        views.append({"K": K.tolist(), "world_from_cam": w2c.tolist(), "width": w, "height": h})
+        views.append({"K": K.tolist(), "world_from_cam": world_from_cam.tolist(), "width": w, "height": h})
     (out_dir / "cameras.json").write_text(json.dumps({"views": views}))
 
 
