@@ -11,6 +11,10 @@ Layout (``<root>`` is the dataset folder)::
     <root>/<uid>/mesh.ply         ground-truth normalized mesh, world frame (Z up)
     <root>/<uid>/<sensor files>   see README "Dataset format"
 
+With ``--output-format webdataset`` the object folders are packed into ``<root>/shards/shard-NNNNNN.tar``
+(``core/shards.py``) and each manifest record names its shard (``{"uid", "shard", ...}``, no ``dir``):
+:func:`list_shards` lists them, :func:`list_objects` lists folders only.
+
 An object folder is written under ``<root>/.tmp/`` and renamed into place when complete; it is listed in
 the manifest only after the rename, so a listed object is always whole.
 
@@ -234,9 +238,11 @@ def read_cameras(object_dir: str | os.PathLike) -> tuple[list[Camera], list[dict
     return [v.camera for v in views], [v.files for v in views]
 
 
-def append_jsonl(path: str | os.PathLike, record: dict) -> None:
-    """Append one line and fsync; a torn last line (killed mid-write) is ignored by :func:`read_jsonl`."""
-    line = json.dumps(record, default=_json_default) + "\n"
+def append_jsonl(path: str | os.PathLike, record: dict | list[dict]) -> None:
+    """Append one line (a list: one line per record, in one write) and fsync; a torn last line (killed
+    mid-write) is ignored by :func:`read_jsonl`."""
+    records = record if isinstance(record, list) else [record]
+    line = "".join(json.dumps(r, default=_json_default) + "\n" for r in records)
     with open(path, "a") as f:
         f.write(line)
         f.flush()
@@ -267,6 +273,8 @@ def _manifest(root: Path) -> list[tuple[str, Path]]:
     path = root / "manifest.jsonl"
     out = []
     for r in read_jsonl(path):
+        if isinstance(r, dict) and "shard" in r:  # an object of a shard: list_shards
+            continue
         uid = r.get("uid") if isinstance(r, dict) else None
         folder = r.get("dir", uid) if isinstance(r, dict) else None
         if not isinstance(uid, str) or not isinstance(folder, str) or not folder or "\x00" in folder:
@@ -283,9 +291,41 @@ def _is_dir(path: Path, manifest: Path) -> bool:
 
 
 def finished_uids(root: str | os.PathLike) -> set[str]:
-    """uids listed in the manifest whose folder exists (the only objects a reader should trust)."""
+    """uids listed in the manifest whose folder (or shard) exists (the only objects a reader should trust)."""
     root = Path(root)
-    return {uid for uid, d in _manifest(root) if _is_dir(d, root / "manifest.jsonl")}
+    in_shards = {uid for shard, uids in list_shards(root) for uid in uids}
+    return in_shards | {uid for uid, d in _manifest(root) if _is_dir(d, root / "manifest.jsonl")}
+
+
+def list_shards(root: str | os.PathLike) -> list[tuple[Path, set[str]]]:
+    """(shard file, uids to read from it) of a webdataset-format dataset (``core/shards.py``), in manifest order.
+
+    A record ``{"uid", "shard": "shards/shard-NNNNNN.tar"}`` lists an object of a shard; the shard must exist.
+    An object listed more than once (``--overwrite``, a resumed run) is read from its last record only.
+    Empty for a folder-format dataset."""
+    root = Path(root)
+    path = root / "manifest.jsonl"
+    last: dict[str, str] = {}
+    for r in read_jsonl(path):
+        shard = r.get("shard") if isinstance(r, dict) else None
+        if shard is None:
+            continue
+        if not isinstance(shard, str) or not shard or "\x00" in shard or not isinstance(r.get("uid"), str):
+            raise InputError(f"{path}: a shard record is not {{'uid': str, 'shard': str}}: {str(r)[:80]!r}")
+        last.pop(r["uid"], None)  # re-insert: dict order becomes the order of last records
+        last[r["uid"]] = shard
+    out: dict[str, set[str]] = {}
+    for uid, shard in last.items():
+        out.setdefault(shard, set()).add(uid)
+    shards = []
+    for shard, uids in out.items():
+        try:
+            ok = (root / shard).is_file()
+        except OSError as exc:
+            raise InputError(f"{path}: a record's shard is not a usable path ({exc.strerror})") from None
+        if ok:
+            shards.append((root / shard, uids))
+    return shards
 
 
 def list_objects(root: str | os.PathLike) -> list[Path]:

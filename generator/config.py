@@ -61,6 +61,11 @@ class GenerateConfig:
     """Redo objects already in the manifest."""
     write_glb: bool = True
     """Also write the normalized, textured object as mesh.glb (glTF, Y up)."""
+    output_format: Literal["folder", "webdataset"] = "folder"
+    """folder: one folder per object; webdataset: the same files in tar shards ``<out>/shards/shard-NNNNNN.tar``
+    of ``shard_size`` objects each (``core/shards.py``, docs/scale.md)."""
+    shard_size: int = 100
+    """Objects per webdataset shard (the last shard of a run, or of a resumed run, may hold fewer)."""
     cameras: CameraConfig = CameraConfig()
     lights: LightConfig = LightConfig()
     cycles: CyclesConfig = CyclesConfig()
@@ -76,6 +81,8 @@ class GenerateConfig:
             raise ValueError(f"unknown sensors {sorted(unknown)}; choose from {', '.join(SENSOR_NAMES)}")
         if self.views < 1 or self.resolution < 8:
             raise ValueError("views must be >= 1 and resolution >= 8")
+        if self.shard_size < 1:
+            raise ValueError("shard_size must be >= 1")
 
     def resolved_cameras(self) -> CameraConfig:
         return dataclasses.replace(self.cameras, views=self.views, width=self.resolution, height=self.resolution)

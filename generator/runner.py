@@ -29,6 +29,8 @@ class RunSummary:
     skipped: list[str]
     failed: list[dict]
     seconds: float
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    """Per object and view: RGB views with more than 2 % of the foreground clipped (``meta.json`` "exposure")."""
 
 
 def _error_record(item: SourceItem, error: str, detail: str = "") -> dict:
@@ -102,14 +104,17 @@ class _Worker:
         self.conn.close()
 
 
-def pending_items(cfg: GenerateConfig, root: Path) -> tuple[list[SourceItem], list[str]]:
+def pending_items(
+    cfg: GenerateConfig, root: Path, staged: set[str] = frozenset()
+) -> tuple[list[SourceItem], list[str]]:
+    """(objects to build, uids already done: listed in the manifest, or ``staged`` for a shard)."""
     items = resolve_source(cfg.source, cfg.count, cfg.families)
     seen, unique = set(), []
     for it in items:  # the same file listed twice is one object
         if it.uid not in seen:
             seen.add(it.uid)
             unique.append(it)
-    done = set() if cfg.overwrite else fmt.finished_uids(root)
+    done = set() if cfg.overwrite else fmt.finished_uids(root) | set(staged)
     return [it for it in unique if it.uid not in done], [it.uid for it in unique if it.uid in done]
 
 
@@ -119,14 +124,25 @@ def run(cfg: GenerateConfig, progress: bool = True) -> RunSummary:
     root.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(root / ".tmp", ignore_errors=True)  # leftovers of a killed run are never complete
     fmt.write_json_atomic(root / "config.json", cfg.to_json())
-    todo, skipped = pending_items(cfg, root)
+    shards = None  # webdataset output: objects are built in shards.staging, then packed (webdataset_output.py)
+    if cfg.output_format == "webdataset":
+        from polysense.generator.webdataset_output import ShardWriter
+
+        shards = ShardWriter(root, cfg.shard_size, cfg.overwrite)
+    object_root = shards.staging if shards is not None else root
+    todo, skipped = pending_items(cfg, root, shards.staged_uids() if shards is not None else set())
     t0 = time.perf_counter()
     done: list[str] = []
     failed: list[dict] = []
+    warnings: list[str] = []
     bar = tqdm(total=len(todo) * cfg.views, unit="view", desc="generate", disable=not progress, dynamic_ncols=True)
 
     def on_ok(rec: dict) -> None:
-        fmt.append_jsonl(root / "manifest.jsonl", rec)
+        warnings.extend(f"{rec['uid']}: {w}" for w in rec.pop("clip_warnings", ()))
+        if shards is not None:
+            shards.add(rec)
+        else:
+            fmt.append_jsonl(root / "manifest.jsonl", rec)
         done.append(rec["uid"])
         bar.update(rec.get("views", cfg.views))
 
@@ -138,20 +154,23 @@ def run(cfg: GenerateConfig, progress: bool = True) -> RunSummary:
         bar.write(f"[polysense] {item.uid}: {error}")
 
     if cfg.run.backend == "ray":
-        _run_ray(cfg, root, todo, on_ok, on_fail)
+        _run_ray(cfg, object_root, todo, on_ok, on_fail)
     elif cfg.run.workers <= 0:
         from polysense.generator.object_pipeline import generate_object
 
         for item in todo:
             try:
-                on_ok(generate_object(item, cfg, root, on_stage=lambda s, u=item.uid: bar.set_postfix_str(f"{u}: {s}")))
+                stage = lambda s, u=item.uid: bar.set_postfix_str(f"{u}: {s}")  # noqa: E731
+                on_ok(generate_object(item, cfg, object_root, on_stage=stage))
             except Exception as exc:
                 on_fail(item, f"{type(exc).__name__}: {exc}", traceback.format_exc())
     else:
-        _run_processes(cfg, root, todo, on_ok, on_fail, bar)
+        _run_processes(cfg, object_root, todo, on_ok, on_fail, bar)
+    if shards is not None:
+        shards.close()
     bar.close()
     shutil.rmtree(root / ".tmp", ignore_errors=True)
-    return RunSummary(done, skipped, failed, time.perf_counter() - t0)
+    return RunSummary(done, skipped, failed, time.perf_counter() - t0, warnings)
 
 
 def _run_processes(cfg, root, todo, on_ok, on_fail, bar) -> None:

@@ -23,7 +23,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from polysense.core import dataset_format, exr_io, frames, seeding
+from polysense.core import dataset_format, exr_io, frames, seeding, shards
 from polysense.core.errors import InputError
 
 Split = Literal["train", "val", "all"]
@@ -284,6 +284,12 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
     )
 
 
+def load_shard(shard: str | Path, cfg: DataConfig, uids: set[str] | None = None) -> list[ObjectViews]:
+    """:func:`load_object` for every object of a webdataset shard (``core/shards.py``; only ``uids`` when given),
+    each extracted into a temporary folder first, so both formats go through the same reader."""
+    return [load_object(d, cfg) for _, d in shards.extracted_objects(shard, uids)]
+
+
 def _lidar_points(obj_dir: Path, meta: dict) -> np.ndarray | None:
     """World points of every LiDAR scan listed in meta['files'] (keys containing 'lidar'), or None."""
     pts = []
@@ -402,6 +408,7 @@ class ObjectDataset(torch.utils.data.Dataset):
     ) -> None:
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         dirs: list[Path] = []
+        shard_objects: list[ObjectViews] = []  # loaded as their shards are read (their folders are temporary)
         for r in roots:
             if not (Path(r) / "manifest.jsonl").is_file():
                 raise ValueError(f"{r}: not a polysense dataset (no manifest.jsonl)")
@@ -410,15 +417,20 @@ class ObjectDataset(torch.utils.data.Dataset):
                 meta.setdefault("uid", d.name)
                 if split == "all" or split_of(meta, cfg) == split:
                     dirs.append(d)
+            for shard, uids in dataset_format.list_shards(r):  # a webdataset-format root
+                for _, d in shards.extracted_objects(shard, uids):
+                    if split == "all" or split_of(read_meta(d), cfg) == split:
+                        shard_objects.append(load_object(d, cfg))
         if cfg.max_objects > 0:
             dirs = dirs[: cfg.max_objects]
+            shard_objects = shard_objects[: max(0, cfg.max_objects - len(dirs))]
         self.cfg, self.split, self.dirs = cfg, split, dirs
         it = dirs
         if progress:
             from tqdm import tqdm
 
             it = tqdm(dirs, desc=f"loading {split}", leave=False)
-        self.objects = [load_object(d, cfg) for d in it]
+        self.objects = [load_object(d, cfg) for d in it] + shard_objects
 
     def __len__(self) -> int:
         return len(self.objects)
