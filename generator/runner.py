@@ -223,6 +223,10 @@ def _run_processes(cfg, root, todo, on_ok, on_fail, bar) -> None:
             w.stop(kill=w.item is not None)
 
 
+#: Reruns of a Ray task whose worker process died (an exception inside the task is not retried: it is recorded).
+RAY_RETRIES = 2
+
+
 def _run_ray(cfg, root, todo, on_ok, on_fail) -> None:
     try:
         import ray
@@ -232,7 +236,9 @@ def _run_ray(cfg, root, todo, on_ok, on_fail) -> None:
     if not ray.is_initialized():
         ray.init(address=cfg.run.ray_address or None, include_dashboard=False, log_to_driver=False)
 
-    @ray.remote(num_cpus=1, max_calls=cfg.run.recycle_every)
+    # A worker that dies mid-object (SIGKILL, out of memory, a lost node) leaves only its .tmp folder; Ray reruns
+    # the task on a fresh worker up to RAY_RETRIES times, then ray.get raises and the object goes to errors.jsonl.
+    @ray.remote(num_cpus=1, max_calls=cfg.run.recycle_every, max_retries=RAY_RETRIES)
     def build(item_d: dict, cfg_json: dict, root_s: str):
         _clean_inherited_sys_path()
         from polysense.generator.object_pipeline import generate_object
