@@ -16,13 +16,40 @@ MaterialCategory = Literal["textured_diffuse", "textureless", "glossy_plastic", 
 MATERIAL_CATEGORIES: tuple[str, ...] = ("textured_diffuse", "textureless", "glossy_plastic", "metal", "glass")
 
 
+ALPHA_MODES: tuple[str, ...] = ("OPAQUE", "MASK", "BLEND")
+
+
+def _check_map(value: np.ndarray | None, what: str, channels: int | None) -> None:
+    """A texture map is uint8 [H, W, channels] (or [H, W] when ``channels`` is None)."""
+    if value is None:
+        return
+    a = np.asarray(value)
+    shape_ok = a.ndim == 2 if channels is None else (a.ndim == 3 and a.shape[2] == channels)
+    if a.dtype != np.uint8 or not shape_ok or a.shape[0] == 0 or a.shape[1] == 0:
+        want = "[H,W]" if channels is None else f"[H,W,{channels}]"
+        raise ValueError(f"Material {what} must be uint8 {want}, got {a.dtype} {a.shape}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Material:
-    """A physically based material description shared by all renderers.
+    """A physically based material description shared by all renderers (glTF 2.0 metallic-roughness).
 
     ``base_color_rgb`` is linear RGB in [0, 1]. ``texture_rgb`` (optional) is an sRGB-encoded uint8 image
     [H, W, 3] multiplying the base colour, looked up with the part's ``uv`` (origin bottom-left, glTF-style
-    v flipped: row 0 of the array is v = 1).
+    v flipped: row 0 of the array is v = 1). Every other map uses the same ``uv`` and row order:
+
+    * ``texture_alpha`` [H, W] uint8, straight (not premultiplied) coverage multiplying ``alpha``; both are
+      used only when ``alpha_mode`` is "MASK" (opaque where alpha >= ``alpha_cutoff``, else cut out) or
+      "BLEND" (partial coverage); "OPAQUE" ignores alpha, as glTF does.
+    * ``metallic_roughness_texture`` [H, W, 3] uint8, linear: G multiplies ``roughness``, B ``metallic``.
+    * ``normal_texture`` [H, W, 3] uint8, tangent space (+Y up, glTF/OpenGL), ``normal_scale`` its strength.
+    * ``bump_texture`` [H, W] uint8 height (OBJ ``bump``), ``bump_strength`` its strength.
+    * ``emission_rgb`` linear radiance (W/(sr m^2) in Cycles units; 1.0 renders as white), multiplied by
+      ``emission_texture`` [H, W, 3] uint8 sRGB when given.
+
+    ``double_sided`` False makes back faces (seen against the winding) invisible, as glTF's single-sided
+    materials are in a rasterizer. The defaults describe a plain opaque two-sided surface, so procedural
+    materials, which set none of these fields, build exactly the shader they always did.
     """
 
     category: str
@@ -33,10 +60,42 @@ class Material:
     transmission: float = 0.0
     texture_rgb: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
     name: str = ""
+    alpha: float = 1.0
+    alpha_mode: str = "OPAQUE"
+    alpha_cutoff: float = 0.5
+    texture_alpha: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    metallic_roughness_texture: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    normal_texture: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    normal_scale: float = 1.0
+    bump_texture: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    bump_strength: float = 1.0
+    emission_rgb: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    emission_texture: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    double_sided: bool = True
 
     def __post_init__(self) -> None:
         if self.category not in MATERIAL_CATEGORIES:
             raise ValueError(f"unknown material category {self.category!r}; expected one of {MATERIAL_CATEGORIES}")
+        if self.alpha_mode not in ALPHA_MODES:
+            raise ValueError(f"unknown alpha mode {self.alpha_mode!r}; expected one of {ALPHA_MODES}")
+        if self.texture_rgb is not None:  # an RGBA texture_rgb is accepted; its alpha is not used
+            a = np.asarray(self.texture_rgb)
+            if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] not in (3, 4):
+                raise ValueError(f"Material texture_rgb must be uint8 [H,W,3], got {a.dtype} {a.shape}")
+        _check_map(self.texture_alpha, "texture_alpha", None)
+        _check_map(self.metallic_roughness_texture, "metallic_roughness_texture", 3)
+        _check_map(self.normal_texture, "normal_texture", 3)
+        _check_map(self.bump_texture, "bump_texture", None)
+        _check_map(self.emission_texture, "emission_texture", 3)
+
+    @property
+    def uses_alpha(self) -> bool:
+        """Whether coverage below 1 can show: a MASK or BLEND material with an alpha below 1 somewhere."""
+        return self.alpha_mode != "OPAQUE" and (self.alpha < 1.0 or self.texture_alpha is not None)
+
+    @property
+    def emits(self) -> bool:
+        return any(float(c) > 0.0 for c in self.emission_rgb)
 
     def to_json(self) -> dict:
         return {
@@ -48,7 +107,36 @@ class Material:
             "ior": float(self.ior),
             "transmission": float(self.transmission),
             "textured": self.texture_rgb is not None,
+            "alpha": float(self.alpha),
+            "alpha_mode": self.alpha_mode,
+            "alpha_cutoff": float(self.alpha_cutoff),
+            "emission_rgb": [float(c) for c in self.emission_rgb],
+            "normal_scale": float(self.normal_scale),
+            "bump_strength": float(self.bump_strength),
+            "double_sided": bool(self.double_sided),
+            "maps": [
+                k
+                for k, v in (
+                    ("base_color", self.texture_rgb),
+                    ("alpha", self.texture_alpha),
+                    ("metallic_roughness", self.metallic_roughness_texture),
+                    ("normal", self.normal_texture),
+                    ("bump", self.bump_texture),
+                    ("emission", self.emission_texture),
+                )
+                if v is not None
+            ],
         }
+
+
+def material_from_json(d: dict) -> Material:
+    """The scalar fields of :meth:`Material.to_json` back as a Material (texture maps are not stored there)."""
+    fields = {f.name for f in dataclasses.fields(Material)}
+    kwargs = {k: v for k, v in d.items() if k in fields}
+    for k in ("base_color_rgb", "emission_rgb"):
+        if k in kwargs:
+            kwargs[k] = tuple(float(c) for c in kwargs[k])
+    return Material(**kwargs)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -130,22 +130,61 @@ def _new_mesh(bpy: Any, part: Part, name: str) -> Any:
     return me
 
 
-def _new_texture_image(bpy: Any, texture_rgb: np.ndarray, name: str) -> Any:
-    """sRGB uint8 [H,W,3] (row 0 = top, v = 1) -> a packed-in-memory byte image (Blender rows start at the bottom)."""
-    tex = np.asarray(texture_rgb)
-    if tex.ndim != 3 or tex.shape[2] not in (3, 4) or tex.dtype != np.uint8:
-        raise ValueError(f"bpy_scene: texture {name!r} must be uint8 [H,W,3], got {tex.dtype} {tex.shape}")
-    h, w = tex.shape[:2]
-    img = bpy.data.images.new(name, width=w, height=h, alpha=False, float_buffer=False)
-    img.colorspace_settings.name = "sRGB"
+def _new_image(bpy: Any, pixels: np.ndarray, name: str, colorspace: str, alpha: np.ndarray | None = None) -> Any:
+    """uint8 [H,W] or [H,W,3] (row 0 = top) plus an optional straight alpha [H,W] -> a byte image.
+
+    ``colorspace`` "sRGB" for colours, "Non-Color" for data (metallic-roughness, normals, heights, alpha).
+    Byte images hold the stored values unconverted, so [H,W] data is put in every channel."""
+    px = np.asarray(pixels)
+    if px.dtype != np.uint8 or px.ndim not in (2, 3) or (px.ndim == 3 and px.shape[2] != 3):
+        raise ValueError(f"bpy_scene: image {name!r} must be uint8 [H,W] or [H,W,3], got {px.dtype} {px.shape}")
+    if px.ndim == 2:
+        px = np.repeat(px[..., None], 3, axis=2)
+    h, w = px.shape[:2]
+    if alpha is not None and np.asarray(alpha).shape != (h, w):
+        raise ValueError(f"bpy_scene: image {name!r} alpha must be [H,W]={h, w}, got {np.asarray(alpha).shape}")
+    img = bpy.data.images.new(name, width=w, height=h, alpha=alpha is not None, float_buffer=False)
+    img.colorspace_settings.name = colorspace
+    if alpha is not None:
+        img.alpha_mode = "STRAIGHT"
     rgba = np.ones((h, w, 4), np.float32)
-    rgba[..., :3] = tex[..., :3].astype(np.float32) / 255.0
+    rgba[..., :3] = px.astype(np.float32) / 255.0
+    if alpha is not None:
+        rgba[..., 3] = np.asarray(alpha, np.float32) / 255.0
     img.pixels.foreach_set(rgba[::-1].ravel())
     img.update()
     return img
 
 
+def _image_node(bpy: Any, nt: Any, image: Any, created: list, interpolation: str = "Linear") -> Any:
+    """An Image Texture node reading ``image`` through the part's "UVMap" layer."""
+    created.append(("images", image.name))
+    tex = nt.nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    tex.interpolation = interpolation
+    uv = nt.nodes.new("ShaderNodeUVMap")
+    uv.uv_map = "UVMap"
+    nt.links.new(uv.outputs["UV"], tex.inputs["Vector"])
+    return tex
+
+
+def _math(nt: Any, op: str, a: Any, b: Any) -> Any:
+    """``a op b`` with a Math node; either side a socket or a number."""
+    node = nt.nodes.new("ShaderNodeMath")
+    node.operation = op
+    for i, x in enumerate((a, b)):
+        if isinstance(x, (int, float)):
+            node.inputs[i].default_value = float(x)
+        else:
+            nt.links.new(x, node.inputs[i])
+    return node.outputs["Value"]
+
+
 def _new_material(bpy: Any, mat: Material, name: str, has_vertex_colors: bool, created: list) -> Any:
+    """A Principled BSDF material: glTF metallic-roughness (see :class:`Material`) in Cycles nodes.
+
+    Only what a material sets is built: a default procedural material is the BSDF with constant inputs
+    (plus its texture or vertex colours), as it always was."""
     m = bpy.data.materials.new(name)
     created.append(("materials", m.name))
     if m.node_tree is None:  # Blender < 5 creates node-less materials
@@ -162,16 +201,20 @@ def _new_material(bpy: Any, mat: Material, name: str, has_vertex_colors: bool, c
     bsdf.inputs["IOR"].default_value = float(max(mat.ior, 1.0))
     bsdf.inputs["Transmission Weight"].default_value = float(np.clip(mat.transmission, 0.0, 1.0))
     color_socket = None  # the output multiplying the base colour, built from texture and vertex colours
+    alpha_socket = None  # straight coverage from the base colour texture's alpha
     if mat.texture_rgb is not None:
-        img = _new_texture_image(bpy, mat.texture_rgb, f"{name}_tex")
-        created.append(("images", img.name))
-        tex = nt.nodes.new("ShaderNodeTexImage")
-        tex.image = img
-        tex.interpolation = "Linear"
-        uv = nt.nodes.new("ShaderNodeUVMap")
-        uv.uv_map = "UVMap"
-        nt.links.new(uv.outputs["UV"], tex.inputs["Vector"])
+        tex_rgb = np.asarray(mat.texture_rgb)
+        if tex_rgb.ndim != 3 or tex_rgb.shape[2] not in (3, 4) or tex_rgb.dtype != np.uint8:
+            raise ValueError(f"bpy_scene: texture {name!r} must be uint8 [H,W,3], got {tex_rgb.dtype} {tex_rgb.shape}")
+        packed_alpha = mat.uses_alpha and mat.texture_alpha is not None
+        packed_alpha = packed_alpha and np.asarray(mat.texture_alpha).shape == tex_rgb.shape[:2]
+        img = _new_image(
+            bpy, tex_rgb[..., :3], f"{name}_tex", "sRGB", alpha=mat.texture_alpha if packed_alpha else None
+        )
+        tex = _image_node(bpy, nt, img, created)
         color_socket = tex.outputs["Color"]
+        if packed_alpha:
+            alpha_socket = tex.outputs["Alpha"]
     if has_vertex_colors:
         attr = nt.nodes.new("ShaderNodeVertexColor")
         attr.layer_name = "Col"
@@ -181,6 +224,70 @@ def _new_material(bpy: Any, mat: Material, name: str, has_vertex_colors: bool, c
         base.outputs["Color"].default_value = (r, g, b, 1.0)
         color_socket = _multiply(nt, color_socket, base.outputs["Color"])
         nt.links.new(color_socket, bsdf.inputs["Base Color"])
+    if mat.uses_alpha:
+        if mat.texture_alpha is not None and alpha_socket is None:
+            a_img = _new_image(bpy, np.asarray(mat.texture_alpha), f"{name}_alpha", "Non-Color")
+            alpha_socket = _image_node(bpy, nt, a_img, created).outputs["Color"]  # grey: any channel
+        alpha = float(np.clip(mat.alpha, 0.0, 1.0))
+        coverage = alpha if alpha_socket is None else _math(nt, "MULTIPLY", alpha_socket, alpha)
+        if mat.alpha_mode == "MASK":  # glTF: opaque where alpha >= cutoff, else fully transparent
+            cutoff = float(mat.alpha_cutoff)
+            if isinstance(coverage, float):
+                coverage = 1.0 if coverage >= cutoff else 0.0
+            else:
+                coverage = _math(nt, "SUBTRACT", 1.0, _math(nt, "LESS_THAN", coverage, cutoff))
+        if isinstance(coverage, float):
+            bsdf.inputs["Alpha"].default_value = coverage
+        else:
+            nt.links.new(coverage, bsdf.inputs["Alpha"])
+    if mat.metallic_roughness_texture is not None:
+        mr_img = _new_image(bpy, np.asarray(mat.metallic_roughness_texture), f"{name}_mr", "Non-Color")
+        sep = nt.nodes.new("ShaderNodeSeparateColor")
+        nt.links.new(_image_node(bpy, nt, mr_img, created).outputs["Color"], sep.inputs["Color"])
+        rough = _math(nt, "MULTIPLY", sep.outputs["Green"], float(np.clip(mat.roughness, 0.0, 1.0)))
+        metal = _math(nt, "MULTIPLY", sep.outputs["Blue"], float(np.clip(mat.metallic, 0.0, 1.0)))
+        nt.links.new(rough, bsdf.inputs["Roughness"])
+        nt.links.new(metal, bsdf.inputs["Metallic"])
+    normal_socket = None
+    if mat.normal_texture is not None:
+        n_img = _new_image(bpy, np.asarray(mat.normal_texture), f"{name}_normal", "Non-Color")
+        nmap = nt.nodes.new("ShaderNodeNormalMap")
+        nmap.space = "TANGENT"
+        nmap.uv_map = "UVMap"
+        nmap.inputs["Strength"].default_value = float(max(mat.normal_scale, 0.0))
+        nt.links.new(_image_node(bpy, nt, n_img, created).outputs["Color"], nmap.inputs["Color"])
+        normal_socket = nmap.outputs["Normal"]
+    if mat.bump_texture is not None:
+        h_img = _new_image(bpy, np.asarray(mat.bump_texture), f"{name}_bump", "Non-Color")
+        bump = nt.nodes.new("ShaderNodeBump")
+        bump.inputs["Strength"].default_value = float(np.clip(mat.bump_strength, 0.0, 1.0))
+        bump.inputs["Distance"].default_value = 0.02  # of the normalized object's unit size
+        nt.links.new(_image_node(bpy, nt, h_img, created).outputs["Color"], bump.inputs["Height"])
+        if normal_socket is not None:
+            nt.links.new(normal_socket, bump.inputs["Normal"])
+        normal_socket = bump.outputs["Normal"]
+    if normal_socket is not None:
+        nt.links.new(normal_socket, bsdf.inputs["Normal"])
+    if mat.emits or mat.emission_texture is not None:
+        e = np.maximum(np.asarray(mat.emission_rgb, dtype=np.float64), 0.0)
+        strength = float(e.max())
+        e_col = e / strength if strength > 0 else e
+        bsdf.inputs["Emission Strength"].default_value = strength
+        bsdf.inputs["Emission Color"].default_value = (*(float(c) for c in e_col), 1.0)
+        if mat.emission_texture is not None:
+            e_img = _new_image(bpy, np.asarray(mat.emission_texture), f"{name}_emission", "sRGB")
+            e_rgb = nt.nodes.new("ShaderNodeRGB")
+            e_rgb.outputs["Color"].default_value = (*(float(c) for c in e_col), 1.0)
+            socket = _multiply(nt, _image_node(bpy, nt, e_img, created).outputs["Color"], e_rgb.outputs["Color"])
+            nt.links.new(socket, bsdf.inputs["Emission Color"])
+    if not mat.double_sided:  # single-sided: a back face lets the ray through, as a rasterizer culls it
+        geo = nt.nodes.new("ShaderNodeNewGeometry")
+        clear = nt.nodes.new("ShaderNodeBsdfTransparent")
+        mix = nt.nodes.new("ShaderNodeMixShader")
+        nt.links.new(geo.outputs["Backfacing"], mix.inputs["Fac"])
+        nt.links.new(bsdf.outputs["BSDF"], mix.inputs[1])
+        nt.links.new(clear.outputs["BSDF"], mix.inputs[2])
+        nt.links.new(mix.outputs["Shader"], out.inputs["Surface"])
     return m
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from polysense.core import frames
 from polysense.core.errors import InputError
 from polysense.generator.asset import Material, ObjectAsset, Part, normalization_transform
+from polysense.generator.file_materials import gltf_material_extras, material_from_visual, read_gltf_json
 from polysense.generator.procedural import make_procedural_asset, procedural_uids
 
 MESH_EXTENSIONS = (".glb", ".gltf", ".obj", ".ply", ".stl", ".fbx")
@@ -86,99 +87,6 @@ def build_asset(item: SourceItem, dataset_seed: int, up_axis: str = "auto") -> O
 
 
 # --- mesh files -------------------------------------------------------------------------------
-
-
-def _to_linear(c_srgb: np.ndarray) -> np.ndarray:
-    c = np.clip(np.asarray(c_srgb, dtype=np.float64), 0, 1)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def _factor(value, default: float, what: str, warnings: list[str]) -> float:
-    """A material scalar from a file: a finite number, or ``default`` with a warning."""
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        x = float("nan")
-    if not np.isfinite(x):
-        warnings.append(f"{what} {value!r} is not a finite number: {default} used")
-        return default
-    return x
-
-
-def _material_from_trimesh(
-    visual, label: str, n_vertices: int, warnings: list[str]
-) -> tuple[Material, np.ndarray | None, np.ndarray | None]:
-    """Material, UVs [V,2] and vertex colours [V,3] from a trimesh visual.
-
-    What a file gets wrong here is recoverable and lands in ``warnings``: a texture that does not decode, UVs
-    or vertex colours of the wrong shape or not finite (dropped), non-finite material factors (defaults)."""
-    uv = None
-    vcol = None
-    mat = getattr(visual, "material", None)
-    kind = getattr(visual, "kind", None)
-    if kind == "vertex":
-        vc = np.asarray(visual.vertex_colors, dtype=np.float64)
-        if vc.ndim == 2 and vc.shape[0] == n_vertices and vc.shape[1] >= 3 and np.isfinite(vc).all():
-            vcol = _to_linear(vc[:, :3] / 255.0)
-        else:
-            warnings.append(f"{label}: vertex colours of shape {vc.shape} for {n_vertices} vertices: ignored")
-    texture = None
-    base = np.array([0.8, 0.8, 0.8])
-    roughness, metallic = 0.6, 0.0
-    if mat is not None:
-        img = getattr(mat, "baseColorTexture", None)
-        if img is None:
-            img = getattr(mat, "image", None)
-        factor = getattr(mat, "baseColorFactor", None)
-        if factor is None:
-            factor = getattr(mat, "diffuse", None)
-        if factor is not None:
-            try:
-                f = np.asarray(factor, dtype=np.float64).reshape(-1)[:3]
-            except (TypeError, ValueError):
-                f = np.zeros(0)
-            if f.shape == (3,) and np.isfinite(f).all():
-                base = _to_linear(f / 255.0)
-            else:
-                warnings.append(f"{label}: base colour {factor!r} unusable: grey used")
-        if getattr(mat, "metallicFactor", None) is not None:
-            metallic = _factor(mat.metallicFactor, 0.0, f"{label}: metallic factor", warnings)
-        if getattr(mat, "roughnessFactor", None) is not None:
-            roughness = _factor(mat.roughnessFactor, 0.6, f"{label}: roughness factor", warnings)
-        if img is not None and not callable(getattr(img, "convert", None)):  # a glTF 'texture' that is no image
-            warnings.append(f"{label}: base colour texture is a {type(img).__name__}, not an image: flat colour used")
-            img = None
-        if img is not None and getattr(visual, "uv", None) is not None:
-            from PIL import Image
-
-            try:
-                texture = np.asarray(img.convert("RGB"), dtype=np.uint8)
-                uv = np.asarray(visual.uv, dtype=np.float64)  # the base colour factor multiplies it (glTF)
-            except (OSError, ValueError, TypeError, SyntaxError, Image.DecompressionBombError) as exc:
-                warnings.append(f"{label}: texture does not decode ({exc}): flat colour used")
-                texture = uv = None
-            if uv is not None and (uv.shape != (n_vertices, 2) or not np.isfinite(uv).all()):
-                warnings.append(
-                    f"{label}: UVs of shape {uv.shape} for {n_vertices} vertices or not finite: flat colour used"
-                )
-                texture = uv = None
-    if texture is not None:
-        category = "metal" if metallic > 0.5 else "textured_diffuse"
-    elif metallic > 0.5:
-        category = "metal"
-    elif roughness < 0.3:
-        category = "glossy_plastic"
-    else:
-        category = "textureless"
-    material = Material(
-        category,
-        tuple(float(c) for c in (base if texture is None else np.ones(3) * base)),
-        roughness=float(np.clip(roughness, 0, 1)),
-        metallic=float(np.clip(metallic, 0, 1)),
-        texture_rgb=texture,
-        name=label,
-    )
-    return material, uv, vcol
 
 
 def _missing_obj_textures(path: Path) -> list[str]:
@@ -281,6 +189,7 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
             scene = _load_trimesh_scene(path, ext, warnings)
         except Exception as exc:
             raise InputError(f"{path}: could not parse {ext} file ({type(exc).__name__}: {exc})") from exc
+        extras = gltf_material_extras(read_gltf_json(path)) if ext in (".glb", ".gltf") else {}
         try:
             geoms = scene.dump()  # applies every node's world transform (multi-node glTF scenes)
         except Exception as exc:
@@ -294,7 +203,7 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
                 raise InputError(f"{path}: part {i} has unreadable vertices or faces ({exc})") from exc
             if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
                 raise InputError(f"{path}: part {i} has vertices {v.shape} and faces {f.shape}, not [V,3] and [F,3]")
-            mat, uv, vcol = _material_from_trimesh(g.visual, f"part_{i}", len(v), warnings)
+            mat, uv, vcol = material_from_visual(g.visual, f"part_{i}", len(v), warnings, extras, path.parent)
             raw_parts.append((v, f, mat, uv, vcol, f"part_{i}"))
     if not raw_parts:
         raise InputError(f"{path}: contains no triangle faces")
