@@ -1,6 +1,9 @@
 """Figure of one object's sensors (RGB, depth, normals, mask, DoLP, AoLP, LiDAR) for the README.
 
 python -m polysense.demo.dataset_figure <dataset root> [--out docs/dataset_example.png] [--objects 3]
+
+A column per sensor the shown objects have (the per-view files of cameras.json, the LiDAR scan of
+meta.json), in the order of :data:`COLUMNS`; a dataset without polarization or LiDAR gets no column for them.
 """
 
 from __future__ import annotations
@@ -13,6 +16,10 @@ import numpy as np
 
 from polysense.core import dataset_format as fmt
 from polysense.core import exr_io
+
+#: Column titles in display order; a column appears when at least one shown object has that sensor.
+COLUMNS = ("RGB", "depth z", "normal (world)", "mask", "DoLP", "AoLP", "LiDAR scan (x-z)")
+LIDAR = "LiDAR scan (x-z)"
 
 
 def _panels(obj: Path, view: int = 0) -> list[tuple[str, np.ndarray, dict]]:
@@ -39,7 +46,43 @@ def _panels(obj: Path, view: int = 0) -> list[tuple[str, np.ndarray, dict]]:
     if "aolp" in f:
         aolp = exr_io.read_exr(obj / f["aolp"])
         out.append(("AoLP", next(iter(aolp.values())), {"cmap": "twilight", "vmin": 0, "vmax": np.pi}))
+    meta = json.loads((obj / "meta.json").read_text())
+    scan = meta.get("files", {}).get("lidar_scan_00_npz")
+    if scan:
+        out.append((LIDAR, np.load(obj / scan)["xyz_world"], {}))
     return out
+
+
+def columns(rows: list[list[tuple[str, np.ndarray, dict]]]) -> list[str]:
+    """The column titles a figure of these objects' panels needs: the sensors present, in :data:`COLUMNS` order."""
+    present = {title for panels in rows for title, _, _ in panels}
+    return [c for c in COLUMNS if c in present]
+
+
+def draw(objs: list[Path]):
+    """A matplotlib figure of ``objs`` (a row each, view 0) and its column titles; the caller saves it."""
+    import matplotlib.pyplot as plt
+
+    rows = [_panels(o) for o in objs]
+    cols = columns(rows)
+    ncol = len(cols)
+    fig, axes = plt.subplots(len(rows), ncol, figsize=(2.2 * ncol, 2.3 * len(rows)), squeeze=False)
+    for r, (obj, panels) in enumerate(zip(objs, rows)):
+        meta = json.loads((obj / "meta.json").read_text())
+        for title, img, kw in panels:
+            ax = axes[r, cols.index(title)]
+            if title == LIDAR:
+                ax.scatter(img[:, 0], img[:, 2], s=0.3, c=img[:, 1], cmap="coolwarm")
+                ax.set_aspect("equal")
+            else:
+                ax.imshow(img, **kw)
+            ax.set_title(title, fontsize=8)
+        axes[r, 0].set_ylabel(f"{meta['family']}\n{','.join(meta['categories'])}", fontsize=7)
+        for a in axes[r]:
+            a.set_xticks([])
+            a.set_yticks([])
+    fig.tight_layout()
+    return fig, cols
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,30 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     objs = fmt.list_objects(args.root)[: args.objects]
     if not objs:
         raise SystemExit(f"{args.root}: no finished objects in manifest.jsonl")
-    rows = [_panels(o) for o in objs]
-    ncol = max(len(r) for r in rows) + 1
-    fig, axes = plt.subplots(len(rows), ncol, figsize=(2.2 * ncol, 2.3 * len(rows)), squeeze=False)
-    for r, (obj, panels) in enumerate(zip(objs, rows)):
-        meta = json.loads((obj / "meta.json").read_text())
-        for c, (title, img, kw) in enumerate(panels):
-            axes[r, c].imshow(img, **kw)
-            axes[r, c].set_title(title, fontsize=8)
-        ax = axes[r, ncol - 1]
-        scan = meta["files"].get("lidar_scan_00_npz")
-        if scan:
-            pts = np.load(obj / scan)
-            xyz = pts["xyz_world"]
-            ax.scatter(xyz[:, 0], xyz[:, 2], s=0.3, c=xyz[:, 1], cmap="coolwarm")
-            ax.set_aspect("equal")
-            ax.set_title("LiDAR scan (x-z)", fontsize=8)
-        axes[r, 0].set_ylabel(f"{meta['family']}\n{','.join(meta['categories'])}", fontsize=7)
-        for a in axes[r]:
-            a.set_xticks([])
-            a.set_yticks([])
-    fig.tight_layout()
+    fig, cols = draw(objs)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
-    print(f"wrote {args.out}")
+    plt.close(fig)
+    print(f"wrote {args.out} ({', '.join(cols)})")
     return 0
 
 
