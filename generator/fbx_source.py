@@ -47,7 +47,29 @@ def _principled_info(material: Any) -> dict:
             info["texture"] = (
                 str(Path(bpy.path.abspath(node.image.filepath)).resolve()) if node.image.filepath else None
             )
+            info["texture_rgb"], problem = _image_pixels(node.image)
+            if problem:
+                info["warning"] = f"base colour texture {node.image.name!r} {problem}: flat colour used"
     return info
+
+
+def _image_pixels(image: Any) -> tuple[np.ndarray | None, str]:
+    """A Blender image (embedded in the FBX, or found beside it) as sRGB uint8 [H,W,3], row 0 = top (v = 1);
+    or (None, what is wrong) when it has no pixels (a missing or unreadable file)."""
+    try:
+        w, h = (int(x) for x in image.size)  # loads the image; (0, 0) when Blender could not
+        if w == 0 or h == 0:
+            return None, "has no pixels (missing or unreadable)"
+        px = np.empty(w * h * image.channels, np.float32)
+        image.pixels.foreach_get(px)
+    except (RuntimeError, ValueError) as exc:
+        return None, f"does not load ({exc})"
+    rgb = px.reshape(h, w, image.channels)[::-1, :, :3]
+    if rgb.shape[2] == 1:
+        rgb = np.repeat(rgb, 3, axis=2)
+    if image.is_float:  # float images hold linear values; byte images the stored (sRGB) bytes
+        rgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(np.clip(rgb, 0, None), 1 / 2.4) - 0.055)
+    return np.ascontiguousarray(np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)), ""
 
 
 _FBX_MAGIC = b"Kaydara FBX Binary  \x00\x1a\x00"
@@ -143,7 +165,10 @@ def load_fbx_parts(path: Path) -> list[tuple[np.ndarray, np.ndarray, dict]]:
     """Import ``path`` in a clean scene; one part per (mesh object, material slot) that has triangles.
 
     Returns ``[(vertices [V,3] float64 world, faces [F,3] int64, info), ...]`` with info keys ``name``,
-    ``object``, ``base_color`` (linear RGB), ``roughness``, ``metallic``, ``texture`` (absolute path or None).
+    ``object``, ``base_color`` (linear RGB), ``roughness``, ``metallic``, ``texture`` (absolute path or None);
+    a part whose base colour is an image texture Blender could load (embedded in the FBX or beside it) also
+    has ``texture_rgb`` (sRGB uint8 [H,W,3], row 0 = v = 1) and ``uv`` [V,2]; ``warning`` says why a texture
+    was not used.
     Raises InputError naming the file when it is missing, unreadable or holds no triangles.
     """
     import bpy
@@ -183,12 +208,32 @@ def load_fbx_parts(path: Path) -> list[tuple[np.ndarray, np.ndarray, dict]]:
                 tris = tris[:, ::-1].copy()
             mat_idx = np.empty(n_t, np.int64)
             me.loop_triangles.foreach_get("material_index", mat_idx)
+            corner_uv = None  # [T,3,2] per triangle corner, from the active UV layer
+            if me.uv_layers.active is not None:
+                loops = np.empty(3 * n_t, np.int64)
+                me.loop_triangles.foreach_get("loops", loops)
+                loop_uv = np.empty(2 * len(me.loops), np.float32)
+                me.uv_layers.active.data.foreach_get("uv", loop_uv)
+                corner_uv = loop_uv.reshape(-1, 2)[loops].reshape(-1, 3, 2).astype(np.float64)
+                if np.linalg.det(world_from_local[:3, :3]) < 0:
+                    corner_uv = corner_uv[:, ::-1].copy()
             slots = [s.material for s in ob.material_slots] or [None]
             for m in np.unique(mat_idx):
                 sel = tris[mat_idx == m]
-                used, inverse = np.unique(sel.ravel(), return_inverse=True)
                 info = _principled_info(slots[int(m)] if int(m) < len(slots) else None)
                 info["object"] = ob.name
+                if info.get("texture_rgb") is not None and corner_uv is not None:
+                    # a vertex per distinct (vertex, uv) pair: UV seams split vertices, as in glTF
+                    uv_sel = corner_uv[mat_idx == m].reshape(-1, 2)
+                    keys = np.concatenate([sel.reshape(-1, 1).astype(np.float64), uv_sel], axis=1)
+                    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+                    info["uv"] = uniq[:, 1:].copy()
+                    parts.append(
+                        (verts_world[uniq[:, 0].astype(np.int64)], inverse.reshape(-1, 3).astype(np.int64), info)
+                    )
+                    continue
+                info.pop("texture_rgb", None)
+                used, inverse = np.unique(sel.ravel(), return_inverse=True)
                 parts.append((verts_world[used].copy(), inverse.reshape(-1, 3).astype(np.int64), info))
         finally:
             ob_eval.to_mesh_clear()

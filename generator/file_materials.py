@@ -104,6 +104,9 @@ def _material_extras(mat: dict, doc: dict) -> dict:
         out["ior"] = ior["ior"]
     pbr = mat.get("pbrMetallicRoughness")
     pbr = pbr if isinstance(pbr, dict) else {}
+    factor = pbr.get("baseColorFactor")
+    if isinstance(factor, list) and len(factor) == 4 and all(isinstance(x, (int, float)) for x in factor):
+        out["base_color_factor"] = [float(x) for x in factor]
     for key, ref in (
         ("baseColorTexture", pbr.get("baseColorTexture")),
         ("metallicRoughnessTexture", pbr.get("metallicRoughnessTexture")),
@@ -210,8 +213,13 @@ def material_from_visual(
     warnings: list[str],
     gltf_extras: dict | None = None,
     folder: Path | None = None,
+    srgb_vertex_colors: bool = True,
 ) -> tuple[Material, np.ndarray | None, np.ndarray | None]:
     """Material, UVs [V,2] and vertex colours [V,3] (linear) from a trimesh visual.
+
+    Colour factors are linear, as glTF specifies (``baseColorFactor``, ``emissiveFactor``) and as Blender's
+    OBJ importer reads ``Kd``; textures are sRGB. Vertex colours are sRGB bytes (PLY) unless
+    ``srgb_vertex_colors`` is False (glTF ``COLOR_0`` is linear).
 
     ``gltf_extras``: :func:`gltf_material_extras` of the file (glTF); ``folder``: where an MTL's maps are
     looked up (OBJ). Recoverable problems land in ``warnings``: a texture that does not decode or is missing,
@@ -223,7 +231,7 @@ def material_from_visual(
     if getattr(visual, "kind", None) == "vertex":
         vc = np.asarray(visual.vertex_colors, dtype=np.float64)
         if vc.ndim == 2 and vc.shape[0] == n_vertices and vc.shape[1] >= 3 and np.isfinite(vc).all():
-            vcol = to_linear(vc[:, :3] / 255.0)
+            vcol = to_linear(vc[:, :3] / 255.0) if srgb_vertex_colors else vc[:, :3] / 255.0
         else:
             warnings.append(f"{label}: vertex colours of shape {vc.shape} for {n_vertices} vertices: ignored")
     kw: dict = {"name": label}
@@ -231,10 +239,15 @@ def material_from_visual(
     roughness, metallic, transmission = 0.6, 0.0, 0.0
     maps: dict[str, np.ndarray] = {}
     if mat is not None:
+        if hasattr(mat, "alphaMode"):  # glTF: an absent factor is 1 (spec), texture or not
+            roughness, metallic, base = 1.0, 1.0, np.ones(3)
         img = getattr(mat, "baseColorTexture", None)
         if img is None:
             img = getattr(mat, "image", None)
         factor = getattr(mat, "baseColorFactor", None)
+        extras = (gltf_extras or {}).get(getattr(mat, "name", None) or "", (gltf_extras or {}).get("", {}))
+        if factor is not None and "base_color_factor" in extras:  # trimesh keeps it as 8-bit
+            factor = np.asarray(extras["base_color_factor"], dtype=np.float64) * 255.0
         if factor is None:
             factor = getattr(mat, "diffuse", None)
         if factor is not None:
@@ -243,13 +256,11 @@ def material_from_visual(
             except (TypeError, ValueError):
                 f = np.zeros(0)
             if f.shape[0] in (3, 4) and np.isfinite(f).all():
-                base = to_linear(f[:3] / 255.0)
+                base = np.clip(f[:3] / 255.0, 0.0, 1.0)
                 if f.shape[0] == 4:
                     kw["alpha"] = float(np.clip(f[3] / 255.0, 0, 1))
             else:
                 warnings.append(f"{label}: base colour {factor!r} unusable: grey used")
-        if hasattr(mat, "alphaMode"):  # glTF: an absent factor is 1 (spec), texture or not
-            roughness, metallic = 1.0, 1.0
         if getattr(mat, "metallicFactor", None) is not None:
             metallic = checked_factor(mat.metallicFactor, 0.0, f"{label}: metallic factor", warnings, 0.0, 1.0)
         if getattr(mat, "roughnessFactor", None) is not None:
@@ -261,7 +272,6 @@ def material_from_visual(
                 maps["texture_alpha"] = decoded[1]
         if hasattr(mat, "alphaMode"):  # glTF
             transmission = _gltf_fields(mat, label, warnings, gltf_extras or {}, kw, maps)
-            extras = (gltf_extras or {}).get(getattr(mat, "name", None) or "", (gltf_extras or {}).get("", {}))
             for slot, image in extras.get("textures", {}).items():
                 if getattr(mat, slot, None) is None:
                     warnings.append(f"{label}: {slot} {image!r} could not be read (missing or not an image): ignored")

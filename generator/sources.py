@@ -174,14 +174,19 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
 
         for i, (v, f, info) in enumerate(load_fbx_parts(path)):
             base = tuple(float(c) for c in info.get("base_color", (0.8, 0.8, 0.8)))[:3]
+            texture, uv = info.get("texture_rgb"), info.get("uv")
+            if info.get("warning"):
+                warnings.append(f"part_{i}: {info['warning']}")
+            metal = info.get("metallic", 0) > 0.5
             mat = Material(
-                "metal" if info.get("metallic", 0) > 0.5 else "textureless",
-                base,
+                "metal" if metal else ("textured_diffuse" if texture is not None else "textureless"),
+                (1.0, 1.0, 1.0) if texture is not None else base,  # Blender's FBX import: the texture alone
                 roughness=float(info.get("roughness", 0.6)),
                 metallic=float(info.get("metallic", 0.0)),
+                texture_rgb=texture,
                 name=f"fbx_{i}",
             )
-            raw_parts.append((np.asarray(v, float), np.asarray(f, np.int64), mat, None, None, f"part_{i}"))
+            raw_parts.append((np.asarray(v, float), np.asarray(f, np.int64), mat, uv, None, f"part_{i}"))
     else:
         if ext == ".obj":
             warnings += [f"missing {m!r}: flat colour used" for m in _missing_obj_textures(path)]
@@ -203,7 +208,9 @@ def load_file_asset(path: Path, uid: str | None = None, up_axis: str = "auto") -
                 raise InputError(f"{path}: part {i} has unreadable vertices or faces ({exc})") from exc
             if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
                 raise InputError(f"{path}: part {i} has vertices {v.shape} and faces {f.shape}, not [V,3] and [F,3]")
-            mat, uv, vcol = material_from_visual(g.visual, f"part_{i}", len(v), warnings, extras, path.parent)
+            mat, uv, vcol = material_from_visual(
+                g.visual, f"part_{i}", len(v), warnings, extras, path.parent, ext not in (".glb", ".gltf")
+            )
             raw_parts.append((v, f, mat, uv, vcol, f"part_{i}"))
     if not raw_parts:
         raise InputError(f"{path}: contains no triangle faces")

@@ -96,3 +96,48 @@ def test_fbx_bad_files_raise_valueerror_naming_the_file(tmp_path):
         load_fbx_parts(garbage)
     with pytest.raises(ValueError, match="missing.fbx"):
         load_fbx_parts(tmp_path / "missing.fbx")
+
+
+def test_fbx_embedded_texture_is_read_with_uvs(tmp_path):
+    """An FBX exported with its texture embedded (path_mode COPY, embed_textures): the part carries the texture's
+    pixels and per-vertex UVs that look up the colour each face was given (red left half, blue right half)."""
+    bpy = require("bpy")
+    from polysense.generator.sources import load_file_asset
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    tex = np.zeros((8, 8, 3), np.uint8)
+    tex[:, :4, 0] = 255
+    tex[:, 4:, 2] = 255
+    png = tmp_path / "halves.png"
+    from PIL import Image
+
+    Image.fromarray(tex).save(png)
+    me = bpy.data.meshes.new("quad")
+    me.from_pydata([(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], [], [(0, 1, 2, 3)])
+    uv = me.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", np.array([0, 0, 1, 0, 1, 1, 0, 1], np.float32))
+    mat = bpy.data.materials.new("textured")
+    nt = mat.node_tree
+    img_node = nt.nodes.new("ShaderNodeTexImage")
+    img_node.image = bpy.data.images.load(str(png))
+    nt.links.new(img_node.outputs["Color"], nt.nodes["Principled BSDF"].inputs["Base Color"])
+    me.materials.append(mat)
+    ob = bpy.data.objects.new("quad", me)
+    bpy.context.scene.collection.objects.link(ob)
+    path = tmp_path / "sub" / "quad.fbx"
+    path.parent.mkdir()
+    bpy.ops.export_scene.fbx(filepath=str(path), path_mode="COPY", embed_textures=True)
+    linked = tmp_path / "linked.fbx"
+    bpy.ops.export_scene.fbx(filepath=str(linked), path_mode="ABSOLUTE")
+    png.unlink()  # only the copy embedded in the FBX is left
+    flat = load_file_asset(linked)  # references the deleted file
+    assert flat.parts[0].material.texture_rgb is None
+    assert any("halves.png" in w and "has no pixels" in w for w in flat.warnings), flat.warnings
+    asset = load_file_asset(path)
+    part = asset.parts[0]
+    assert part.material.texture_rgb is not None and part.uv is not None, asset.warnings
+    np.testing.assert_array_equal(part.material.texture_rgb, tex)
+    assert part.uv.shape == (len(part.vertices_world), 2)
+    left = part.vertices_world[:, 0] < 0  # world x < 0 has u = 0
+    np.testing.assert_allclose(part.uv[left, 0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(part.uv[~left, 0], 1.0, atol=1e-6)

@@ -105,9 +105,9 @@ def test_gltf_metallic_roughness_fields_are_read(tmp_path):
     assert asset.warnings == ()
     m = asset.parts[0].material
     assert (m.alpha_mode, m.alpha_cutoff, m.double_sided) == ("MASK", pytest.approx(0.3), True)
-    assert m.alpha == pytest.approx(0.8, abs=1 / 255)
+    assert m.alpha == pytest.approx(0.8)
     np.testing.assert_array_equal(m.texture_alpha, _half_alpha_texture()[..., 3])
-    np.testing.assert_allclose(m.base_color_rgb, [1.0, 0.214, 0.051], atol=0.01)  # sRGB factor -> linear
+    np.testing.assert_allclose(m.base_color_rgb, [1.0, 0.5, 0.25])  # glTF factors are linear, kept exactly
     assert (m.metallic, m.roughness) == (pytest.approx(0.9), pytest.approx(0.7))
     np.testing.assert_array_equal(m.metallic_roughness_texture, mr)
     assert m.normal_texture is not None and m.normal_scale == pytest.approx(0.6)
