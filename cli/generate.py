@@ -30,6 +30,8 @@ def cli_main(argv: list[str] | None = None) -> int:
         print(f"polysense generate: {exc}", file=sys.stderr)
         return 2
     summary = runner.run(cfg)
+    for w in summary.warnings:
+        print(f"polysense generate: warning: {w}", file=sys.stderr)
     print(
         f"polysense generate: {len(summary.done)} objects written, {len(summary.skipped)} already done, "
         f"{len(summary.failed)} failed in {summary.seconds:.1f} s -> {cfg.out} "

@@ -4,9 +4,15 @@ Two renders per view, no compositor (Blender 5 removed ``scene.node_tree``):
 
 * **beauty** (``cfg.samples`` spp, Blackman-Harris filter ``cfg.filter_width_px``): the Combined pass as a
   float32 multilayer EXR, read back in numpy. Combined is linear, premultiplied RGBA with
-  ``film_transparent`` (alpha = coverage). The PNG is made in numpy: un-premultiply, clip to [0, 1], sRGB
-  OETF — exactly what Blender's "Standard" view transform does — then 8-bit; alpha is stored straight.
-  ``rgb_linear/*.exr`` (optional) keeps the premultiplied linear RGBA.
+  ``film_transparent`` (alpha = coverage). Every view is rendered before any PNG is written, so that one
+  exposure factor for the object can be chosen (``cfg.exposure``, :mod:`polysense.generator.exposure`:
+  "highlight_cap" darkens an object just enough that at most ``cfg.max_clipped_fraction`` of each view's
+  foreground is white in all channels; "fixed" keeps the factor 1). The PNG is made in numpy: scale by the
+  factor, un-premultiply, clip to [0, 1], sRGB OETF — exactly what Blender's "Standard" view transform does
+  — then 8-bit; alpha is stored straight. ``rgb_linear/*.exr`` (optional) keeps the scaled premultiplied
+  linear RGBA. Scaling the image is scaling every light and the ambient by the factor (Cycles is linear in
+  emitted power, up to its indirect-light clamp), which is how the pipeline hands the other sensors the
+  same exposure.
 * **data** (1 spp, filter width ``cfg.data_filter_width_px`` ≈ 0 so the one camera ray passes through the
   pixel centre, no bounces): the view-layer Depth and Normal passes. Measured on bpy 5.0.1 (and checked in
   ``tests/generator/test_cycles_render.py``): Depth.Z is the planar z-distance (not ray length), the
@@ -22,11 +28,12 @@ import dataclasses
 import tempfile
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from polysense.core import exr_io
-from polysense.generator import studio_template
+from polysense.generator import exposure, studio_template
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 
 CYCLES_SENSORS = frozenset({"rgb", "depth", "normal", "mask"})
@@ -58,6 +65,16 @@ class CyclesConfig:
     """"auto": ``studio.blend`` when found, else the studio built in code; "blend" or "code" to force one."""
     persistent_data: bool = True
     """Keep Cycles' scene (BVH, images) between the views of one object."""
+    exposure: Literal["highlight_cap", "fixed"] = "highlight_cap"
+    """"highlight_cap": scale the object's lights by the largest factor <= 1 that keeps at most
+    ``max_clipped_fraction`` of each view's foreground from clipping (docs/exposure.md); "fixed": the rig as
+    sampled (factor 1)."""
+    max_clipped_fraction: float = 0.01
+    """Fraction of a view's foreground allowed to be white (>= 0.95 in all channels) under "highlight_cap"."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.max_clipped_fraction < 1.0:
+            raise ValueError(f"cycles: max_clipped_fraction must be in [0, 1), got {self.max_clipped_fraction}")
 
 
 def _pass(chans: dict[str, np.ndarray], name: str, path: Path) -> np.ndarray:
@@ -139,6 +156,7 @@ def render(ctx: SensorContext, cfg: CyclesConfig, sensors: frozenset[str]) -> Se
     for sub in subdirs:
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     view_files: dict[int, dict[str, str]] = {i: {} for i in range(len(ctx.cameras))}
+    exposure_scale = 1.0
     t0 = time.perf_counter()
     timings = {"setup_s": 0.0, "beauty_s": 0.0, "data_s": 0.0, "write_s": 0.0}
     with (
@@ -159,6 +177,8 @@ def render(ctx: SensorContext, cfg: CyclesConfig, sensors: frozenset[str]) -> Se
                 persistent_data=cfg.persistent_data,
             )
             scene.cycles.use_denoising = bool(cfg.denoise)
+            studio_template.configure_diffuse_passes(bpy.context.view_layer, cfg.exposure == "highlight_cap")
+            limits = []  # per view: the largest exposure factor that keeps it within max_clipped_fraction
             for i, cam in enumerate(ctx.cameras):
                 t = time.perf_counter()
                 bpy_scene.set_camera(scene, handles.camera_object, cam)
@@ -166,7 +186,27 @@ def render(ctx: SensorContext, cfg: CyclesConfig, sensors: frozenset[str]) -> Se
                 chans = _render_to_exr(bpy, scene, path)
                 timings["beauty_s"] += time.perf_counter() - t
                 t = time.perf_counter()
+                if cfg.exposure == "highlight_cap":
+                    rgba = np.stack([_pass(chans, f"Combined.{c}", path) for c in "RGBA"], axis=-1)
+                    straight, fg = exposure.straight_rgb_and_foreground(rgba)
+                    diffuse = [
+                        (_pass(chans, f"Diffuse Direct.{c}", path) + _pass(chans, f"Diffuse Indirect.{c}", path))
+                        * _pass(chans, f"Diffuse Color.{c}", path)
+                        for c in "RGB"
+                    ]
+                    # Light and colour passes are each weighted by coverage: their product by coverage squared.
+                    diffuse_premult = np.stack(diffuse, axis=-1) / np.maximum(rgba[..., 3:4], 1e-6)
+                    counted = exposure.diffuse_lit(rgba[..., :3], diffuse_premult, fg)
+                    limits.append(exposure.view_exposure_limit(straight, fg, cfg.max_clipped_fraction, counted))
+                timings["write_s"] += time.perf_counter() - t
+            exposure_scale = float(min([1.0, *limits]))
+            for i in range(len(ctx.cameras)):
+                t = time.perf_counter()
+                path = Path(tmp) / f"beauty_{i:04d}.exr"
+                chans = exr_io.read_exr(path)
                 rgba = np.stack([_pass(chans, f"Combined.{c}", path) for c in "RGBA"], axis=-1)
+                if exposure_scale != 1.0:
+                    rgba[..., :3] *= np.float32(exposure_scale)
                 rel = f"rgb/{i:04d}.png"
                 Image.fromarray(premultiplied_to_png_rgba(rgba), mode="RGBA").save(out_dir / rel)
                 view_files[i]["rgb"] = rel
@@ -187,6 +227,7 @@ def render(ctx: SensorContext, cfg: CyclesConfig, sensors: frozenset[str]) -> Se
                 persistent_data=cfg.persistent_data,
             )
             studio_template.configure_data_passes(bpy.context.view_layer)
+            studio_template.configure_diffuse_passes(bpy.context.view_layer, False)
             for i, cam in enumerate(ctx.cameras):
                 t = time.perf_counter()
                 bpy_scene.set_camera(scene, handles.camera_object, cam)
@@ -224,7 +265,11 @@ def render(ctx: SensorContext, cfg: CyclesConfig, sensors: frozenset[str]) -> Se
         "threads": int(cfg.threads),
         "views": len(ctx.cameras),
         "sensors": sorted(sensors),
-        "rgb_encoding": "PNG RGBA8, straight alpha, sRGB OETF (= Standard view transform) of linear radiance",
+        "rgb_encoding": "PNG RGBA8, straight alpha, sRGB OETF (= Standard view transform) of exposure_scale x "
+        "linear radiance",
+        "exposure": cfg.exposure,
+        "exposure_scale": exposure_scale,
+        "max_clipped_fraction": float(cfg.max_clipped_fraction),
         "rgb_linear_encoding": "EXR RGBA float32, linear, premultiplied alpha" if cfg.write_linear_exr else None,
         **{k: round(v, 4) for k, v in timings.items()},
         "total_s": round(time.perf_counter() - t0, 4),

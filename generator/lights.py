@@ -37,6 +37,14 @@ class LightRig:
     def to_json(self) -> dict:
         return {"lights": [l.to_json() for l in self.lights], "ambient_rgb": list(self.ambient_rgb)}
 
+    def scaled(self, factor: float) -> LightRig:
+        """Every light's power and the ambient radiance times ``factor`` (an exposure change: images scale by it)."""
+        f = float(factor)
+        return LightRig(
+            tuple(dataclasses.replace(l, power_w=l.power_w * f) for l in self.lights),
+            tuple(float(a) * f for a in self.ambient_rgb),
+        )
+
 
 @dataclasses.dataclass(frozen=True)
 class LightConfig:

@@ -8,6 +8,7 @@ absent, or complete.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import os
 import platform
@@ -21,9 +22,10 @@ from polysense.core import dataset_format as fmt
 from polysense.core import frames
 from polysense.core.cameras import sample_cameras
 from polysense.core.seeding import rng_for
+from polysense.generator import exposure
 from polysense.generator.asset import ObjectAsset
 from polysense.generator.config import GenerateConfig
-from polysense.generator.lights import sample_light_rig
+from polysense.generator.lights import LightRig, sample_light_rig
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 from polysense.generator.sources import SourceItem, build_asset
 
@@ -96,6 +98,8 @@ def run_sensors(ctx: SensorContext, cfg: GenerateConfig, on_stage=None) -> dict[
             cycles_set = image if cfg.geometry_backend == "cycles" else frozenset({"rgb"})
             stage("cycles")
             outputs["cycles"] = cycles_render.render(ctx, cfg.resolved_cycles(), cycles_set)
+            # The exposure Cycles chose is a scale of the whole rig: the other sensors render under it too.
+            ctx = dataclasses.replace(ctx, lights=exposed_rig(ctx.lights, outputs))
             rest = image - cycles_set
             if rest:
                 from polysense.generator import geometry_render
@@ -118,6 +122,32 @@ def run_sensors(ctx: SensorContext, cfg: GenerateConfig, on_stage=None) -> dict[
         stage("points")
         outputs["points"] = surface_points.render(ctx, cfg.points)
     return outputs
+
+
+def exposed_rig(rig: LightRig, outputs: dict[str, SensorOutput]) -> LightRig:
+    """The rig as the images saw it: ``rig`` scaled by the Cycles exposure factor (1 without RGB)."""
+    cycles = outputs.get("cycles")
+    scale = float(cycles.meta.get("exposure_scale", 1.0)) if cycles is not None else 1.0
+    return rig if scale == 1.0 else rig.scaled(scale)
+
+
+def clipped_fractions(obj_dir: Path, view_files: dict[int, dict[str, str]]) -> list[float] | None:
+    """Per view, the fraction of foreground pixels of ``rgb/*.png`` at >= 0.95 in all channels (None without RGB).
+
+    The foreground is the view's mask when one was written, else the PNG's alpha >= 0.5."""
+    from PIL import Image
+
+    if not view_files or any("rgb" not in view_files[i] for i in view_files):
+        return None
+    out = []
+    for i in sorted(view_files):
+        rgba = np.asarray(Image.open(obj_dir / view_files[i]["rgb"]).convert("RGBA"))
+        if "mask" in view_files[i]:
+            fg = np.asarray(Image.open(obj_dir / view_files[i]["mask"]).convert("L")) > 127
+        else:
+            fg = rgba[..., 3] >= 128
+        out.append(round(exposure.clipped_fraction(rgba[..., :3], fg), 6))
+    return out
 
 
 def generate_object(item: SourceItem, cfg: GenerateConfig, root: Path, on_stage=None) -> dict:
@@ -147,6 +177,15 @@ def generate_object(item: SourceItem, cfg: GenerateConfig, root: Path, on_stage=
                 view_files.setdefault(i, {}).update(fmap)
             files.update(out.object_files)
             sensor_meta[name] = out.meta
+        rig = exposed_rig(rig, outputs)
+        clipped = clipped_fractions(tmp, view_files)
+        specular = sorted(set(asset.categories) & {"metal", "glass", "glossy_plastic"})
+        why = f"; {', '.join(specular)}: highlights of lights stay white" if specular else ""
+        clip_warnings = [
+            f"view {i}: {100 * c:.1f} % of the foreground clipped (>= {exposure.CLIP_LEVEL} in all channels{why})"
+            for i, c in enumerate(clipped or [])
+            if c > exposure.WARN_CLIPPED_FRACTION
+        ]
         fmt.write_json_atomic(tmp / "cameras.json", fmt.cameras_json(cameras, view_files))
         fmt.write_json_atomic(tmp / "transforms.json", fmt.transforms_json(cameras, view_files))
         bounds = asset.bounds_world()
@@ -169,8 +208,14 @@ def generate_object(item: SourceItem, cfg: GenerateConfig, root: Path, on_stage=
             "files": files,
             "seed": cfg.seed,
             "lights": rig.to_json(),
+            "exposure": {
+                "rule": cfg.cycles.exposure if clipped is not None else None,
+                "scale": float(outputs["cycles"].meta.get("exposure_scale", 1.0)) if "cycles" in outputs else 1.0,
+                "clip_level": exposure.CLIP_LEVEL,
+                "clipped_fraction": clipped,
+            },
             "convention": fmt.CONVENTION,
-            "warnings": list(asset.warnings),
+            "warnings": list(asset.warnings) + clip_warnings,
             "sensors": sensor_meta,
             "timings_s": {"setup": t_setup - t0, "sensors": t_sensors - t_setup},
             "config": cfg.to_json(),
@@ -194,4 +239,5 @@ def generate_object(item: SourceItem, cfg: GenerateConfig, root: Path, on_stage=
         "categories": asset.categories,
         "views": len(cameras),
         "seconds": round(time.perf_counter() - t0, 3),
+        "clip_warnings": clip_warnings,  # for the run summary; the runner keeps it out of the manifest
     }

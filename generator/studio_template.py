@@ -106,6 +106,13 @@ def configure_data_passes(view_layer: Any) -> None:
     view_layer.use_pass_normal = True
 
 
+def configure_diffuse_passes(view_layer: Any, enabled: bool) -> None:
+    """Diffuse Direct / Indirect / Color passes on a ``bpy.types.ViewLayer`` (the exposure rule reads them)."""
+    view_layer.use_pass_diffuse_direct = bool(enabled)
+    view_layer.use_pass_diffuse_indirect = bool(enabled)
+    view_layer.use_pass_diffuse_color = bool(enabled)
+
+
 def build_world(bpy: Any, scene: Any, ambient_rgb: tuple[float, float, float] = (0.2, 0.2, 0.2)) -> Any:
     """Create (or reuse) :data:`WORLD_NAME` with a uniform Background colour and assign it to ``scene``."""
     world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
