@@ -67,8 +67,8 @@ class CyclesConfig:
     """Keep Cycles' scene (BVH, images) between the views of one object."""
     exposure: Literal["highlight_cap", "fixed"] = "highlight_cap"
     """"highlight_cap": scale the object's lights by the largest factor <= 1 that keeps at most
-    ``max_clipped_fraction`` of each view's foreground from clipping (docs/exposure.md); "fixed": the rig as
-    sampled (factor 1)."""
+    ``max_clipped_fraction`` of each view's foreground from clipping, counting diffuse-lit pixels only (the
+    highlights of lights in metal and glass stay white; docs/exposure.md); "fixed": the rig as sampled."""
     max_clipped_fraction: float = 0.01
     """Fraction of a view's foreground allowed to be white (>= 0.95 in all channels) under "highlight_cap"."""
 
