@@ -249,11 +249,13 @@ def _run_ray(cfg, root, todo, on_ok, on_fail) -> None:
             return "error", {"error": f"{type(exc).__name__}: {exc}", "detail": traceback.format_exc()}
 
     cfg_json = cfg.to_json()
-    # Bounded in-flight tasks so the timeout clock starts when a task can actually run.
-    max_inflight = max(1, int(ray.available_resources().get("CPU", 1)))
+    # Bounded in-flight tasks so the timeout clock starts when a task can actually run. The bound is the
+    # cluster's CPU count, read on every turn (nodes may join or leave); available_resources() is not used: it
+    # lags behind tasks that just finished, and read at the start it held a 2-CPU instance to one task at a time.
     queue = list(reversed(todo))
     refs: dict = {}
     while queue or refs:
+        max_inflight = max(1, int(ray.cluster_resources().get("CPU", 1)))
         while queue and len(refs) < max_inflight:
             it = queue.pop()
             refs[build.remote(dataclasses.asdict(it), cfg_json, str(root))] = (it, time.monotonic())

@@ -120,3 +120,25 @@ def test_worker_killed_on_every_attempt_is_recorded_in_errors(tmp_path, ray):
         "manifest.jsonl",
         "shards",
     ]
+
+
+def test_objects_run_concurrently_on_every_cpu(tmp_path, ray):
+    """Two CPUs: two objects are built at once, also in a run that follows another (the in-flight bound once
+    read available_resources(), which lags behind the tasks that just finished, and held a 2-CPU instance to one
+    task at a time)."""
+    runner.run(_cfg(tmp_path, out=str(tmp_path / "before"), count=2), progress=False)
+    cfg = _cfg(tmp_path, count=4)
+    tmp_root, most, stop = Path(cfg.out) / ".tmp", [0], threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            building = len(list(tmp_root.glob("proc-*"))) if tmp_root.is_dir() else 0
+            most[0] = max(most[0], building)
+            time.sleep(0.01)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    s = runner.run(cfg, progress=False)
+    stop.set()
+    watcher.join()
+    assert len(s.done) == 4 and most[0] == 2
