@@ -13,6 +13,8 @@ BENCHES = {
     "merge": "polysense.bench.bench_merge",
     "counts": "polysense.bench.bench_counts",
     "addon": "polysense.bench.bench_addon",
+    "ray": "polysense.bench.bench_ray_scaling",
+    "scale": "polysense.bench.scale_projection",  # after `generator` and `ray`: it reads their JSON
 }
 
 

@@ -11,7 +11,7 @@ import sys
 
 SUBCOMMANDS = {
     "generate": ("polysense.cli.generate", "generate a synthetic multi-sensor dataset"),
-    "bench": ("polysense.cli.bench", "run a benchmark: generator | polarization | lidar | model | merge | addon"),
+    "bench": ("polysense.cli.bench", "run a benchmark: generator | polarization | lidar | model | ... | ray | scale"),
     "train": ("polysense.model.training.train", "train the reconstruction model"),
     "reconstruct": ("polysense.cli.reconstruct", "images -> gaussians.ply, mesh, cameras"),
     "eval": ("polysense.model.evaluation.evaluate", "evaluate a checkpoint on a dataset"),
