@@ -27,6 +27,7 @@ from polysense.core import dataset_format, frames
 from polysense.model.evaluation import metrics as M
 from polysense.model.evaluation.evaluate import _gt_mesh, view_order
 from polysense.model.reconstruction import hull_fusion
+from polysense.model.reconstruction.config import ReconstructConfig
 from polysense.model.reconstruction.reconstruct import Reconstructor
 from polysense.model.training.data import DataConfig, load_object
 
@@ -69,9 +70,10 @@ def main() -> None:
     ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--modes", nargs="+", default=None, help="a subset of the fusion rows by name")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="weights (default: the shipped checkpoint)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    rec = Reconstructor()
+    rec = Reconstructor(ReconstructConfig(checkpoint=args.checkpoint))
     HF = hull_fusion.HullFusionConfig
     modes = {
         "carve (previous)": None,
@@ -83,7 +85,7 @@ def main() -> None:
         "blend 2, masks x2": HF(mode="blend", blend_views=2.0, mask_upsample=2),
     }
     modes = {k: v for k, v in modes.items() if args.modes is None or k in args.modes}
-    hulls = ("hull-gt (pixel rays)", "hull-gt at the network's 64 px")
+    hulls = ("hull-gt (pixel rays)", f"hull-gt at the network's {rec.model_config.image_size} px")
     rows: dict[str, dict[int, list]] = {m: {n: [] for n in args.views} for m in [*modes, *hulls]}
     objs = dataset_format.list_objects(args.dataset)[: args.objects]
     for obj_dir in objs:
