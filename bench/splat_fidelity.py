@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from polysense.core import image_io
+
 _BLENDER_SCRIPT = r"""
 import json, sys, time
 import numpy as np
@@ -101,14 +103,6 @@ def render_blender(
         return read_png(out), json.loads(lines[-1][len("SPLAT_JSON ") :])
 
 
-def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def _linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.clip(x, 0.0, None) ** (1 / 2.4) - 0.055)
-
-
 def render_reference(
     ply: str | os.PathLike, K_px: np.ndarray, world_from_cam: np.ndarray, width: int, height: int,
     background: float = 1.0, linear_blend: bool = False,
@@ -126,7 +120,7 @@ def render_reference(
     colors = np.clip(data.colors_rgb(), 0.0, 1.0)
     bg = np.full(3, float(background))
     if linear_blend:
-        colors, bg = _srgb_to_linear(colors), _srgb_to_linear(bg)
+        colors, bg = image_io.srgb_to_linear(colors, np.float64), image_io.srgb_to_linear(bg, np.float64)
 
     def t(a):
         return torch.as_tensor(np.asarray(a, np.float64))
@@ -134,7 +128,7 @@ def render_reference(
     rgb, _ = render_gaussians(t(data.positions), t(cov_w), t(colors), t(data.opacities()), t(world_from_cam),
                               t(K_px), int(width), int(height), background=t(bg))  # fmt: skip
     rgb = rgb.numpy()
-    return _linear_to_srgb(rgb) if linear_blend else rgb
+    return image_io.linear_to_srgb(rgb, np.float64) if linear_blend else rgb
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:

@@ -36,16 +36,17 @@ def check_declared_size(path: str | os.PathLike, width: int, height: int) -> Non
         )
 
 
-def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
-    """sRGB transfer function (IEC 61966-2-1) on values clipped to [0, 1]."""
-    x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055).astype(np.float32)
+def linear_to_srgb(linear: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """sRGB transfer function (IEC 61966-2-1, what Blender's Standard view transform does) on values clipped
+    to [0, 1], computed in ``dtype``. The one copy in the project: colour conventions live here."""
+    x = np.clip(np.asarray(linear, dtype=dtype), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055).astype(dtype)
 
 
-def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
-    """Inverse sRGB transfer function on values clipped to [0, 1]."""
-    x = np.clip(np.asarray(srgb, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)
+def srgb_to_linear(srgb: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """Inverse sRGB transfer function on values clipped to [0, 1], computed in ``dtype``."""
+    x = np.clip(np.asarray(srgb, dtype=dtype), 0.0, 1.0)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(dtype)
 
 
 def _load_exr(path: Path) -> tuple[np.ndarray, np.ndarray | None]:

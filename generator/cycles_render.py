@@ -32,7 +32,7 @@ from typing import Literal
 
 import numpy as np
 
-from polysense.core import exr_io
+from polysense.core import exr_io, image_io
 from polysense.generator import exposure, studio_template
 from polysense.generator.sensor_api import SensorContext, SensorOutput
 
@@ -84,19 +84,13 @@ def _pass(chans: dict[str, np.ndarray], name: str, path: Path) -> np.ndarray:
     raise ValueError(f"{path}: Cycles EXR lacks channel {name!r} (has {sorted(chans)})")
 
 
-def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
-    """sRGB OETF (IEC 61966-2-1) of linear values clipped to [0, 1]; what the Standard view transform does."""
-    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
-
-
 def premultiplied_to_png_rgba(rgba_premult: np.ndarray) -> np.ndarray:
     """Linear premultiplied RGBA [H,W,4] -> uint8 RGBA [H,W,4]: straight alpha, sRGB-encoded colour."""
     rgba = np.asarray(rgba_premult, dtype=np.float64)
     alpha = np.clip(rgba[..., 3:4], 0.0, 1.0)
     straight = np.where(alpha > 1e-6, rgba[..., :3] / np.maximum(alpha, 1e-6), 0.0)
     out = np.empty(rgba.shape[:2] + (4,), np.uint8)
-    out[..., :3] = np.round(linear_to_srgb(straight) * 255.0).astype(np.uint8)
+    out[..., :3] = np.round(image_io.linear_to_srgb(straight, np.float64) * 255.0).astype(np.uint8)
     out[..., 3] = np.round(alpha[..., 0] * 255.0).astype(np.uint8)
     return out
 

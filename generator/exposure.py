@@ -25,6 +25,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from polysense.core import image_io
+
 #: Display (sRGB-encoded) value at and above which a channel counts as clipped.
 CLIP_LEVEL = 0.95
 #: A view with more than this fraction of clipped foreground pixels is reported in the run summary.
@@ -32,9 +34,8 @@ WARN_CLIPPED_FRACTION = 0.02
 
 
 def srgb_to_linear(v: np.ndarray | float) -> np.ndarray:
-    """Inverse sRGB OETF (IEC 61966-2-1) of display values in [0, 1]."""
-    v = np.clip(np.asarray(v, dtype=np.float64), 0.0, 1.0)
-    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    """Inverse sRGB OETF (IEC 61966-2-1) of display values in [0, 1], in float64."""
+    return image_io.srgb_to_linear(v, np.float64)
 
 
 #: Linear radiance whose sRGB encoding is :data:`CLIP_LEVEL` (≈ 0.888).

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from polysense.core import image_io
 from polysense.core.errors import InputError
 
 
@@ -68,7 +69,7 @@ def _image_pixels(image: Any) -> tuple[np.ndarray | None, str]:
     if rgb.shape[2] == 1:
         rgb = np.repeat(rgb, 3, axis=2)
     if image.is_float:  # float images hold linear values; byte images the stored (sRGB) bytes
-        rgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(np.clip(rgb, 0, None), 1 / 2.4) - 0.055)
+        rgb = image_io.linear_to_srgb(rgb, np.float64)
     return np.ascontiguousarray(np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)), ""
 
 

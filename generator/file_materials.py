@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
+from polysense.core import image_io
 from polysense.generator.asset import Material
 
 
 def to_linear(c_srgb: np.ndarray) -> np.ndarray:
     """sRGB-encoded values in [0, 1] -> linear (IEC 61966-2-1 EOTF), clipped to [0, 1] first."""
-    c = np.clip(np.asarray(c_srgb, dtype=np.float64), 0, 1)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return image_io.srgb_to_linear(c_srgb, np.float64)
 
 
 def checked_factor(

@@ -39,7 +39,7 @@ from typing import Literal
 
 import numpy as np
 
-from polysense.core import frames
+from polysense.core import frames, image_io
 from polysense.core.atomic_write import atomic_path
 from polysense.core.cameras import Camera
 from polysense.core.exr_io import write_exr
@@ -182,8 +182,7 @@ def select_variant(requested: str = "auto", spectral: bool = True) -> tuple[str,
 
 def srgb_to_linear(srgb_u8: np.ndarray) -> np.ndarray:
     """sRGB uint8 image [H,W,3] -> linear float32 [H,W,3] in [0, 1] (IEC 61966-2-1)."""
-    c = np.asarray(srgb_u8, dtype=np.float32) / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return image_io.srgb_to_linear(np.asarray(srgb_u8, dtype=np.float32) / 255.0)
 
 
 def _reflectance(material: Material) -> dict:

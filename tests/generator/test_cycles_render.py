@@ -255,7 +255,11 @@ def test_blend_template_matches_studio_in_code_and_nothing_leaks(tmp_path):
 
 
 def test_srgb_encoding_matches_reference_formula():
-    from polysense.generator.cycles_render import linear_to_srgb, premultiplied_to_png_rgba
+    from polysense.core.image_io import linear_to_srgb as srgb_of
+    from polysense.generator.cycles_render import premultiplied_to_png_rgba
+
+    def linear_to_srgb(x):
+        return srgb_of(x, np.float64)  # the encoder the Cycles sensor uses
 
     x = np.linspace(-0.1, 1.2, 27)
     ref = np.array(

@@ -26,9 +26,10 @@ def test_clip_level_is_243_of_255():
 
 
 def _encode(straight: np.ndarray) -> np.ndarray:
-    from polysense.generator.cycles_render import linear_to_srgb
+    from polysense.generator.cycles_render import premultiplied_to_png_rgba
 
-    return np.round(linear_to_srgb(straight) * 255).astype(np.uint8)
+    rgba = np.concatenate([straight, np.ones_like(straight[..., :1])], -1)
+    return premultiplied_to_png_rgba(rgba)[..., :3]
 
 
 @pytest.mark.parametrize("max_clipped", [0.0, 0.01, 0.05])
