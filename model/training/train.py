@@ -143,6 +143,34 @@ def preset(name: str) -> TrainConfig:
 # --- helpers ---------------------------------------------------------------------------------------
 
 
+#: Convolutions that read the normalized input image (its channels: RGB, extra sensors, background cue).
+_INPUT_CONVS = ("patch_embed.weight", "detail.enc.0.0.weight", "refine1.weight")
+
+
+def grow_input_channels(state: dict[str, torch.Tensor], model: ReconNet) -> dict[str, torch.Tensor]:
+    """``state`` (weights of a network with fewer input channels, e.g. RGB only) fitted to ``model``'s extra
+    sensor channels: in every convolution that reads the input image, the new channels get zero weights, so the
+    fine-tuned network starts as the given one and learns what the extra sensors add. The extra channels sit
+    between RGB and the background cue (model/network.py builds the input that way)."""
+    out = dict(state)
+    target = model.state_dict()
+    cue = int(model.cfg.background_cue)
+    for name in _INPUT_CONVS:
+        if name not in state or name not in target or state[name].shape == target[name].shape:
+            continue
+        w_old, w_new = state[name], torch.zeros_like(target[name])
+        extra = w_new.shape[1] - w_old.shape[1]
+        if extra <= 0 or w_old.shape[0] != w_new.shape[0] or w_old.shape[2:] != w_new.shape[2:]:
+            continue  # not a channel growth: load_state_dict reports the mismatch
+        keep = w_old.shape[1] - cue  # channels before the cue (head features + RGB, or RGB)
+        w_new[:, :keep] = w_old[:, :keep]
+        if cue:
+            w_new[:, -1] = w_old[:, -1]
+        out[name] = w_new
+    return out
+
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warm-up then cosine decay to 10 % of ``cfg.lr``."""
     if step < cfg.warmup_steps:
@@ -290,7 +318,8 @@ def train(cfg: TrainConfig) -> dict:
     start_step, curve = 0, []
     last = run_dir / "last" / "model.safetensors"
     if cfg.init_from and not (cfg.resume and last.is_file()):
-        missing, unexpected = model.load_state_dict(ckpt.read_safetensors(Path(cfg.init_from)), strict=False)
+        init = grow_input_channels(ckpt.read_safetensors(Path(cfg.init_from)), model)
+        missing, unexpected = model.load_state_dict(init, strict=False)
         new_modules = [k for k in missing if not k.startswith(_GROWABLE)]
         if new_modules or unexpected:
             raise ValueError(

@@ -231,3 +231,28 @@ def test_torchrun_command_line_two_processes(fake_root, tmp_path):
     summary = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1])
     assert summary["world_size"] == 2 and summary["final_step"] == 2
     assert (run_dir / "model.safetensors").is_file()
+
+
+def test_init_from_an_rgb_network_grows_the_sensor_channels_with_zero_weights():
+    """--init-from RGB weights into a polarization network (3 extra channels between RGB and the background
+    cue): every tensor loads, and the grown network ignores the new channels until it is trained."""
+    from polysense.model.training.train import grow_input_channels
+
+    torch.manual_seed(0)
+    rgb_cfg = preset("tiny").model
+    rgb = ReconNet(rgb_cfg).eval()
+    with torch.no_grad():  # non-zero heads, so the comparison below sees the whole network
+        for p in rgb.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    pol = ReconNet(dataclasses.replace(rgb_cfg, in_channels=6)).eval()
+    missing, unexpected = pol.load_state_dict(grow_input_channels(rgb.state_dict(), pol), strict=False)
+    assert not missing and not unexpected
+    x = torch.rand(1, 2, 6, rgb_cfg.image_size, rgb_cfg.image_size)
+    with torch.no_grad():
+        a, b = rgb(x[:, :, :3]), pol(x)
+    torch.testing.assert_close(a.points_own, b.points_own)
+    torch.testing.assert_close(a.fg_logit, b.fg_logit)
+    torch.testing.assert_close(a.query_means, b.query_means)
+    with torch.no_grad():  # and the new channels are read once they have weights
+        pol.patch_embed.weight[:, 3:6] += 1.0
+        assert not torch.allclose(pol(x).points_own, b.points_own)
