@@ -10,7 +10,7 @@ DEBS   := libegl1 libgl1 libgl1-mesa-dri libllvm19 libx11-6 libxrender1 libxfixe
           libxcb1 libxext6 libsm6 libxxf86vm1
 DEMO   ?= out/demo
 
-.PHONY: setup system-deps demo test test-quick fuzz lint addon templates bench checkpoint figures heldout compare clean-demo
+.PHONY: setup system-deps demo test test-quick fuzz lint addon templates bench checkpoint figures heldout compare clean-demo multisensor
 
 setup: $(STAMP)
 
@@ -88,6 +88,22 @@ heldout: setup
 	for f in eval eval_oracle; do for s in --strict ""; do \
 	  $(PY) docs/probes/eval_view_steps.py $$s docs/eval_test3/$$f/eval.json; \
 	  $(PY) docs/probes/eval_view_steps.py $$s --by-family docs/eval_test3/$$f/eval.json; done; done > docs/eval_test3/view_steps.txt
+
+# Multi-sensor inputs, measured (docs/multisensor.md): 158 procedural objects with polarization and LiDAR at 64²
+# (seed 50, the fixed exposure the set was rendered with; ~40 min), then the same 300-step fine-tune of the 64²
+# checkpoint three times -- RGB only, + DoLP / AoLP, + sparse LiDAR depth (~6 min each) -- scored on the set's
+# held-out split, glass and metal objects apart. 2 CPU cores.
+SENS_TUNE := --preset cpu --data-roots data/sens_train --init-from model/checkpoints/polysense_small.safetensors \
+  --steps 300 --lr 3e-4 --warmup-steps 30 --val-every 0 --ckpt-every 100
+multisensor: setup
+	$(PY) -m polysense.cli generate --out data/sens_train --count 158 --views 8 --resolution 64 --samples 32 \
+	  --sensors rgb depth normal mask polarization lidar points --points.near-surface-count 0 \
+	  --points.uniform-count 0 --no-write-glb --seed 50 --cycles.exposure fixed
+	$(PY) -m polysense.cli train $(SENS_TUNE) --run-dir runs/sens_rgb
+	$(PY) -m polysense.cli train $(SENS_TUNE) --run-dir runs/sens_pol --data.sensors polarization
+	$(PY) -m polysense.cli train $(SENS_TUNE) --run-dir runs/sens_lidar --data.sensors lidar
+	$(PY) docs/probes/multisensor_eval.py data/sens_train runs/sens_rgb runs/sens_pol runs/sens_lidar \
+	  --out docs/multisensor_eval.md
 
 # polysense compare (issue 19): every method on a freshly generated split (9 objects, seed 7, ~1 min) at 1/2/4/8
 # views -> docs/compare/ (compare.md, accuracy_vs_time.png, fscore_vs_views.png, ~8 min), then the stability

@@ -98,7 +98,7 @@ _ABSENT_MEANS = {"detail_channels": (), "background_cue": False, "surfel_thickne
 #: Ranges a config file's ModelConfig fields must lie in: ten times the shipped model's widths and more, small
 #: enough that no single tensor of the architecture exceeds ~256 MiB (dim x dim x mlp_ratio floats).
 _MAX_WIDTH = 2048
-_MAX_INT = {"depth": 64, "query_layers": 64, "heads": 256, "patch": 64, "image_size": 4096, "token_downsample": 16}
+_MAX_INT = {"depth": 64, "query_layers": 64, "heads": 256, "patch": 64, "image_size": 4096}
 _MAX_FLOAT = {"mlp_ratio": 16.0}
 
 

@@ -50,13 +50,7 @@ class ModelConfig:
     """Architecture of :class:`ReconNet` (saved as JSON beside every checkpoint)."""
 
     image_size: int = 64
-    """Square input side in pixels (inference resizes/pads inputs to it); the per-pixel outputs have this size."""
-    token_downsample: int = 1
-    """The transformer sees the input box-downsampled by this factor: its token grid is image_size / (patch x
-    token_downsample) per side, while the dense head (detail branch, refinement convolutions, per-pixel points,
-    masks and Gaussians) runs at the full image_size. 2 with image_size 128 keeps the 8 x 8 token grid of a 64²
-    model (the same weight shapes, so a 64² checkpoint initializes it) and doubles the output resolution, which
-    is what bounds F@0.02 and the sharpness of the predicted masks that hull fusion carves with."""
+    """Square input side in pixels (inference resizes/pads inputs to it)."""
     in_channels: int = 3
     """Input channels: 3 (sRGB) plus extra sensor channels (see model/training/data.py)."""
     patch: int = 8
@@ -104,11 +98,8 @@ class ModelConfig:
     for the normal head)."""
 
     def __post_init__(self) -> None:
-        if self.token_downsample < 1 or self.image_size % (self.patch * self.token_downsample):
-            raise ValueError(
-                f"ModelConfig: image_size {self.image_size} is not a multiple of patch {self.patch} x "
-                f"token_downsample {self.token_downsample}"
-            )
+        if self.image_size % self.patch:
+            raise ValueError(f"ModelConfig: image_size {self.image_size} is not a multiple of patch {self.patch}")
         if self.dim % self.heads:
             raise ValueError(f"ModelConfig: dim {self.dim} is not divisible by heads {self.heads}")
         if self.detail_channels and self.patch % (1 << (len(self.detail_channels) - 1)):
@@ -305,18 +296,17 @@ class ReconNet(nn.Module):
                 f"model/network.py: expected images [B, V, {cfg.in_channels}, H, W], got {tuple(images.shape)}"
             )
         b, v, c, H, W = images.shape
-        p, ds = cfg.patch, cfg.token_downsample
-        if H % (p * ds) or W % (p * ds):
-            raise ValueError(f"model/network.py: image size {H}x{W} is not a multiple of patch {p} x {ds}")
-        h, w = H // (p * ds), W // (p * ds)
+        p = cfg.patch
+        if H % p or W % p:
+            raise ValueError(f"model/network.py: image size {H}x{W} is not a multiple of patch {p}")
+        h, w = H // p, W // p
         x_in = images.reshape(b * v, c, H, W)
         x_norm = torch.cat([x_in[:, :3] * 2.0 - 1.0, x_in[:, 3:]], 1)
         if cfg.background_cue:
             x_norm = torch.cat([x_norm, 2.0 * background_difference(x_in[:, :3])], 1)
-        x_tok = F.avg_pool2d(x_norm, ds) if ds > 1 else x_norm  # what the transformer sees
 
         # 1-2. tokens [B*V, 1 + h*w, D]
-        tok = self.patch_embed(x_tok).flatten(2).transpose(1, 2) + sincos_pos_embed_2d(h, w, cfg.dim, images.device)
+        tok = self.patch_embed(x_norm).flatten(2).transpose(1, 2) + sincos_pos_embed_2d(h, w, cfg.dim, images.device)
         tok = torch.cat([self.camera_token.expand(b * v, 1, cfg.dim), tok], 1)
         role = torch.ones(v, dtype=torch.long, device=images.device)
         role[0] = 0
@@ -330,16 +320,9 @@ class ReconNet(nn.Module):
         tok = self.norm(tok)
         cam_tok, patch_tok = tok[:, 0], tok[:, 1:]
 
-        # 4. dense head: unpatchify [B*V, h*w, p*p*hh] -> [B*V, hh, h*p, w*p], upsampled to [B*V, hh, H, W]
+        # 4. dense head: unpatchify [B*V, h*w, p*p*hh] -> [B*V, hh, H, W]
         hh = cfg.head_hidden
-        feat = (
-            self.unpatch(patch_tok)
-            .view(b * v, h, w, p, p, hh)
-            .permute(0, 5, 1, 3, 2, 4)
-            .reshape(b * v, hh, h * p, w * p)
-        )
-        if ds > 1:
-            feat = F.interpolate(feat, size=(H, W), mode="bilinear", align_corners=False)
+        feat = self.unpatch(patch_tok).view(b * v, h, w, p, p, hh).permute(0, 5, 1, 3, 2, 4).reshape(b * v, hh, H, W)
         if self.detail is not None:
             feat = feat + self.detail(x_norm, patch_tok.transpose(1, 2).reshape(b * v, cfg.dim, h, w))
         feat = F.gelu(self.refine1(torch.cat([feat, x_norm], 1)))

@@ -5,9 +5,7 @@
 
 Presets (``--preset``; any field can still be overridden on the command line):
 * ``tiny``: a few-thousand-parameter model on 32^2 images, for tests;
-* ``cpu``: the 64² recipe: default ModelConfig (64^2, ~4.5 M parameters), batch 4, 1-6 views;
-* ``cpu128``: the same network with its dense head at 128^2 (``token_downsample=2``), fine-tuned from the
-  ``cpu`` weights (``--init-from``) on 128^2 renders, 1,500 steps;
+* ``cpu``: the shipped checkpoint's recipe: default ModelConfig (64^2, ~4.4 M parameters), batch 4, 1-8 views;
 * ``gpu``: the same network, larger batch and more steps (CUDA, nccl under torchrun).
 
 Every step draws one number of views n in [min_views, max_views] (shared by all ranks) and, per item, a
@@ -115,17 +113,6 @@ def preset(name: str) -> TrainConfig:
         )
     if name == "cpu":
         return TrainConfig(steps=9000, lr=1e-3, data=DataConfig(max_views=6), loss=LossConfig(camera=0.1, fg=1.0))
-    if name == "cpu128":
-        # The cpu recipe's network with its dense head at 128² (tokens still from a 64² view of the input),
-        # fine-tuned from the 64² weights (--init-from): the weight shapes are the same.
-        return TrainConfig(
-            steps=1500,
-            lr=5e-4,
-            warmup_steps=100,
-            model=ModelConfig(image_size=128, token_downsample=2),
-            data=DataConfig(image_size=128, max_views=6),
-            loss=LossConfig(camera=0.1, fg=1.0),
-        )
     if name == "gpu":
         return TrainConfig(
             batch_size=32,
@@ -137,7 +124,7 @@ def preset(name: str) -> TrainConfig:
             num_workers=6,
             val_objects=64,
         )
-    raise ValueError(f"model/training/train.py: unknown preset {name!r}; expected tiny, cpu, cpu128 or gpu")
+    raise ValueError(f"model/training/train.py: unknown preset {name!r}; expected tiny, cpu or gpu")
 
 
 # --- helpers ---------------------------------------------------------------------------------------

@@ -52,36 +52,6 @@ def test_forward_shapes():
     assert bool((g.opacities > 0).all() and (g.opacities < 1).all())
 
 
-def test_token_downsample_runs_the_transformer_on_the_pooled_image():
-    """token_downsample=2 at 2x the size: the same weights as the 1x model, per-pixel outputs at full size, and
-    the token path (cameras) exactly that of the 1x model on the box-downsampled image (no background cue,
-    which is computed at full resolution before pooling)."""
-    import dataclasses
-
-    import torch.nn.functional as F
-
-    small_cfg = dataclasses.replace(preset("tiny").model, background_cue=False)
-    big_cfg = dataclasses.replace(small_cfg, image_size=2 * small_cfg.image_size, token_downsample=2)
-    torch.manual_seed(0)
-    small = ReconNet(small_cfg).eval()
-    big = ReconNet(big_cfg).eval()
-    big.load_state_dict(small.state_dict())  # same shapes: a 1x checkpoint initializes the 2x model
-    with torch.no_grad():
-        for p in small.camera_head[-1].parameters():  # make the camera head non-trivial
-            p.normal_(0, 0.1)
-        big.camera_head.load_state_dict(small.camera_head.state_dict())
-        x = torch.rand(1, 3, 3, big_cfg.image_size, big_cfg.image_size)
-        out_big = big(x)
-        out_small = small(F.avg_pool2d(x.flatten(0, 1), 2).unflatten(0, (1, 3)))
-    s = big_cfg.image_size
-    assert out_big.points_own.shape == (1, 3, s, s, 3) and out_big.fg_logit.shape == (1, 3, s, s)
-    torch.testing.assert_close(out_big.cam0_from_cam, out_small.cam0_from_cam)
-    torch.testing.assert_close(out_big.focal_frac, out_small.focal_frac)
-    assert not torch.allclose(out_small.cam0_from_cam[:, 1:], torch.eye(4).expand(1, 2, 4, 4))
-    with pytest.raises(ValueError, match="token_downsample"):
-        ModelConfig(image_size=72, patch=8, token_downsample=2)
-
-
 def test_rejects_wrong_channels():
     m = tiny_model()
     with pytest.raises(ValueError, match="network.py"):
