@@ -69,6 +69,13 @@ def score_run(run: Path, dataset: Path, objects: int) -> tuple[str, list[dict]]:
                 "f02": float(f["fscore@0.02"]),
             }
         )
+    w = model.patch_embed.weight.detach().abs()  # input channels: RGB, extra sensors, background cue
+    extra = w.shape[1] - 3 - int(mcfg.background_cue)
+    if extra > 0:
+        print(
+            f"{run}: mean |weight| of the patch embedding on RGB {float(w[:, :3].mean()):.4f}, "
+            f"on the {extra} sensor channels {float(w[:, 3 : 3 + extra].mean()):.4f}"
+        )
     return "+".join(("rgb", *sensors)), rows
 
 
