@@ -157,7 +157,6 @@ def grow_input_channels(state: dict[str, torch.Tensor], model: ReconNet) -> dict
     return out
 
 
-
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warm-up then cosine decay to 10 % of ``cfg.lr``."""
     if step < cfg.warmup_steps:
