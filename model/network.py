@@ -97,6 +97,13 @@ class ModelConfig:
     (model/reconstruction/merge.py) could never pass on them, and their axes were no normals (49 deg error against 28 deg
     for the normal head)."""
 
+    shared_points: bool = False
+    """A second per-pixel point map: every view's pixels in the *reference view's* frame (DUSt3R's shared-frame
+    point map), unpatchified linearly from each patch token, with its own confidence. Each view's pose is then
+    the weighted Procrustes fit of its own-frame points onto it (closed form, :func:`procrustes_cam0_from_cam`),
+    so every pixel supervises the relative pose and nothing can collapse to one mean camera. False: the pose is
+    the camera token's (checkpoints before this option)."""
+
     def __post_init__(self) -> None:
         if self.image_size % self.patch:
             raise ValueError(f"ModelConfig: image_size {self.image_size} is not a multiple of patch {self.patch}")
@@ -131,6 +138,8 @@ class ReconOutput:
     query_quats_wxyz: Tensor  # [B, Q*G, 4]
     query_opacity: Tensor  # [B, Q*G]
     query_rgb: Tensor  # [B, Q*G, 3]
+    points_shared: Tensor | None = None  # [B, V, H, W, 3] every pixel in view 0's frame (shared_points models)
+    shared_confidence: Tensor | None = None  # [B, V, H, W] >= 1, confidence of points_shared
 
     @property
     def fg_prob(self) -> Tensor:  # [B, V, H, W]
@@ -271,6 +280,8 @@ class ReconNet(nn.Module):
         self.detail = DetailBranch(c_in, d, tuple(cfg.detail_channels), hh) if cfg.detail_channels else None
         # camera head: quat 4, translation 3, log focal 1
         self.camera_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, 8))
+        # shared-frame point map: per pixel an offset (3) from the camera-head placement + confidence (1)
+        self.shared_unpatch = nn.Linear(d, p * p * 4) if cfg.shared_points else None
         # 3D queries
         self.queries = nn.Parameter(torch.randn(cfg.num_queries, d) * 0.02)
         self.query_base_pos = nn.Parameter(torch.rand(cfg.num_queries, 3) - 0.5)  # object units around anchor
@@ -278,7 +289,9 @@ class ReconNet(nn.Module):
         self.query_layers = nn.ModuleList(QueryLayer(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.query_layers))
         self.query_norm = nn.LayerNorm(d)
         self.query_out = nn.Linear(d, cfg.gaussians_per_query * QUERY_CHANNELS)
-        for lin in (self.pixel_out, self.query_out, self.camera_head[-1]):
+        for lin in (self.pixel_out, self.query_out, self.camera_head[-1], self.shared_unpatch):
+            if lin is None:
+                continue
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
         with torch.no_grad():  # spread the G Gaussians of a query a little at init
@@ -359,6 +372,18 @@ class ReconNet(nn.Module):
             pixel_scales = torch.cat([pixel_scales[..., :2], thin], -1)
         else:
             quats_own = F.normalize(raw[..., 11:15] + torch.tensor([1.0, 0, 0, 0], device=images.device), dim=-1)
+        points_shared = shared_conf = None
+        if self.shared_unpatch is not None:
+            # 5b. shared frame: the camera head's placement plus a per-pixel offset (zero for view 0, whose
+            # frame it is); the pose is the Procrustes fit onto it (no gradient: the point term trains it)
+            sraw = self.shared_unpatch(patch_tok).view(b, v, h, w, p, p, 4).permute(0, 1, 2, 4, 3, 5, 6)
+            sraw = sraw.reshape(b, v, H, W, 4)
+            placed, _, _ = compose_cam0(points_own, normals_own, quats_own, cam0_from_cam)
+            points_shared = placed + torch.where(is_ref[..., None, None], 0.0, sraw[..., :3])
+            shared_conf = 1.0 + torch.exp(sraw[..., 3].clamp(max=10.0))
+            with torch.no_grad():
+                weight = torch.sigmoid(raw[..., 7]) * shared_conf
+                cam0_from_cam = procrustes_cam0_from_cam(points_own, points_shared, weight)
         points, normals, pixel_quats = compose_cam0(points_own, normals_own, quats_own, cam0_from_cam)
         pixel_opacity = torch.sigmoid(raw[..., 15] + 2.0)
         rgb_in = x_in[:, :3].permute(0, 2, 3, 1).reshape(b, v, H, W, 3).clamp(0.01, 0.99)
@@ -398,6 +423,8 @@ class ReconNet(nn.Module):
             query_quats_wxyz=flat(query_quats),
             query_opacity=flat(query_opacity),
             query_rgb=flat(query_rgb),
+            points_shared=points_shared,
+            shared_confidence=shared_conf,
         )
 
 
@@ -451,6 +478,30 @@ def surfel_quats_wxyz(normals: Tensor) -> Tensor:
     flip = torch.tensor([0.0, 1.0, 0.0, 0.0], device=normals.device, dtype=normals.dtype).expand_as(arc)
     ident = torch.tensor([1.0, 0.0, 0.0, 0.0], device=normals.device, dtype=normals.dtype).expand_as(arc)
     return torch.where((1.0 - nz)[..., None] < 1e-6, ident, quat_mul_wxyz(arc, flip))
+
+
+def procrustes_cam0_from_cam(points_own: Tensor, points_cam0: Tensor, weights: Tensor) -> Tensor:
+    """Rigid ``cam0_from_cam`` [B, V, 4, 4] minimizing sum_pixels w ||R p_own + t - p_cam0||^2 per view (weighted
+    Kabsch: the SVD of the weighted cross-covariance, with the reflection fixed), from points [B, V, H, W, 3]
+    and weights [B, V, H, W] >= 0. Solved in float64. View 0 is set to the identity (its own frame is the
+    shared one)."""
+    b, v = points_own.shape[:2]
+    a = points_own.reshape(b, v, -1, 3).double()
+    c = points_cam0.reshape(b, v, -1, 3).double()
+    w = weights.reshape(b, v, -1).double().clamp_min(0.0) + 1e-12
+    ws = w.sum(-1, keepdim=True)
+    mean_a = (w[..., None] * a).sum(2) / ws
+    mean_c = (w[..., None] * c).sum(2) / ws
+    cov = torch.einsum("bvn,bvni,bvnj->bvij", w, a - mean_a[:, :, None], c - mean_c[:, :, None]) / ws[..., None]
+    U, _, Vh = torch.linalg.svd(cov)
+    flip = torch.sign(torch.linalg.det(Vh.transpose(-1, -2) @ U.transpose(-1, -2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(flip), torch.ones_like(flip), flip], -1))
+    R = Vh.transpose(-1, -2) @ D @ U.transpose(-1, -2)
+    t = mean_c - torch.einsum("bvij,bvj->bvi", R, mean_a)
+    T = torch.zeros(b, v, 4, 4, dtype=torch.float64, device=points_own.device)
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = R, t, 1.0
+    T[:, 0] = torch.eye(4, dtype=torch.float64, device=points_own.device)
+    return T.to(points_own.dtype)
 
 
 def compose_cam0(

@@ -11,7 +11,13 @@ Terms (weights in :class:`LossConfig`):
   so geometry never pays for pose errors and the pose is learnt by the camera term alone);
 * ``normal``: ``1 - cos`` on foreground pixels (own frame);
 * ``fg``: binary cross-entropy of the foreground logit against GT coverage (alpha);
-* ``camera``: rotation geodesic angle + translation L1 / s for views 1..V-1, |log focal error| for all;
+* ``shared_point``: the same confidence-weighted regression for the shared-frame point map (every view's
+  pixels in view 0's frame, ``points_shared``; models with ``shared_points`` only), views 1..V-1 (view 0's
+  shared points are its own-frame ones). Their pose is the Procrustes fit onto this map, so this term is
+  what trains it;
+* ``camera``: rotation geodesic angle + translation L1 / s for views 1..V-1, |log focal error| for all (with
+  ``shared_points`` the pose is a closed-form fit without gradient: the term then reports it and trains the
+  focal length only);
 * ``chamfer``: symmetric Chamfer (L2 distances / s) between {query means + GT-foreground pixel points moved
   into view 0's frame with the GT poses, subsampled} and the GT surface points (which include surfaces no input view sees);
 * ``query_opacity``: BCE of each query Gaussian's opacity against ``exp(-(d/tau)^2)``, d its (detached)
@@ -38,6 +44,7 @@ class LossConfig:
     """Loss weights and constants."""
 
     point: float = 1.0
+    shared_point: float = 1.0
     normal: float = 0.5
     fg: float = 0.5
     camera: float = 0.5
@@ -103,6 +110,15 @@ def compute_losses(
     terms["point"] = ((conf * err - cfg.conf_alpha * torch.log(conf)) * validf).sum() / n_valid
     terms["point_err"] = ((err * validf).sum() / n_valid).detach()
 
+    if out.points_shared is not None and v > 1:  # shared frame (view 0's), views 1..V-1
+        err_s = (out.points_shared[:, 1:] - batch["points_cam0"][:, 1:]).norm(dim=-1) / s.view(b, 1, 1, 1)
+        conf_s, valid_s = out.shared_confidence[:, 1:], validf[:, 1:]
+        n_s = valid_s.sum().clamp_min(1.0)
+        terms["shared_point"] = ((conf_s * err_s - cfg.conf_alpha * torch.log(conf_s)) * valid_s).sum() / n_s
+        terms["shared_err"] = ((err_s * valid_s).sum() / n_s).detach()
+    else:
+        terms["shared_point"] = out.points_own.sum() * 0.0
+
     # normals
     gt_n = F.normalize(gt_n_own, dim=-1)
     nmask = validf * (batch["normals_cam0"].norm(dim=-1) > 0.5).float()
@@ -123,6 +139,7 @@ def compute_losses(
             rot_term = rot
         cam = rot_term.mean() + trans.mean()
         terms["rot_deg"] = (rot.mean() * 180.0 / torch.pi).detach()
+        terms["rra15_ref"] = (rot < 15.0 * torch.pi / 180.0).float().mean().detach()  # views within 15 deg of view 0
     else:
         cam = out.cam0_from_cam.sum() * 0.0
     focal = (torch.log(out.focal_frac) - torch.log(batch["focal_frac"])).abs().mean()
@@ -164,7 +181,18 @@ def compute_losses(
     )  # in-plane sigmas (a surfel's third is derived)
     terms["scale"] = (log_err * validf).sum() / n_valid
 
-    names = ["point", "normal", "fg", "pixel_opacity", "camera", "chamfer", "query_opacity", "colour", "scale"]
+    names = [
+        "point",
+        "shared_point",
+        "normal",
+        "fg",
+        "pixel_opacity",
+        "camera",
+        "chamfer",
+        "query_opacity",
+        "colour",
+        "scale",
+    ]
     terms["total"] = sum(getattr(cfg, k) * terms[k] for k in names)
     return terms
 

@@ -81,7 +81,7 @@ class TrainConfig:
 
 
 #: Modules that ``--init-from`` may find missing in an older checkpoint (added later, zero-initialized outputs).
-_GROWABLE = ("detail.",)
+_GROWABLE = ("detail.", "shared_unpatch.")
 
 
 def preset(name: str) -> TrainConfig:

@@ -32,7 +32,7 @@ def test_save_load_bit_identical(tmp_path):
     with torch.no_grad():
         a, b = m(x), m2(x)
     for k, t in vars(a).items():
-        assert torch.equal(t, getattr(b, k)), k
+        assert (t is None and getattr(b, k) is None) or torch.equal(t, getattr(b, k)), k
 
 
 def test_pickle_checkpoint_is_rejected(tmp_path):

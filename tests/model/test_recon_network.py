@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,7 @@ from polysense.model.network import (
     background_difference,
     matrix_to_quat_wxyz,
     pixel_gaussian_set,
+    procrustes_cam0_from_cam,
     quat_wxyz_to_matrix,
     surfel_quats_wxyz,
     with_poses,
@@ -22,9 +25,9 @@ from polysense.model.training.train import preset
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def tiny_model(seed: int = 0) -> ReconNet:
+def tiny_model(seed: int = 0, **overrides) -> ReconNet:
     torch.manual_seed(seed)
-    return ReconNet(preset("tiny").model).eval()
+    return ReconNet(dataclasses.replace(preset("tiny").model, **overrides)).eval()
 
 
 def test_default_model_is_small_enough():
@@ -75,9 +78,10 @@ def test_permuting_other_views_is_equivariant():
     assert not torch.allclose(c.points_cam0[:, 1], a.points_cam0[:, 0], atol=1e-4)
 
 
+@pytest.mark.parametrize("shared", [False, True])
 @pytest.mark.parametrize("kind", ["black", "white", "noise"])
-def test_degenerate_images_give_finite_outputs(kind):
-    m = tiny_model()
+def test_degenerate_images_give_finite_outputs(kind, shared):
+    m = tiny_model(shared_points=shared)
     with torch.no_grad():
         for p in m.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -86,7 +90,59 @@ def test_degenerate_images_give_finite_outputs(kind):
     with torch.no_grad():
         out = m(x)
     for name, t in vars(out).items():
-        assert torch.isfinite(t).all(), name
+        assert t is None or torch.isfinite(t).all(), name
+    assert (out.points_shared is not None) == shared
+
+
+def _procrustes_reference(a: np.ndarray, c: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Slow twin of procrustes_cam0_from_cam for one view: scipy's weighted align_vectors on centred points."""
+    from scipy.spatial.transform import Rotation
+
+    ma, mc = (w[:, None] * a).sum(0) / w.sum(), (w[:, None] * c).sum(0) / w.sum()
+    R = Rotation.align_vectors(c - mc, a - ma, weights=w)[0].as_matrix()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, mc - R @ ma
+    return T
+
+
+def test_procrustes_matches_reference_and_recovers_poses(rng):
+    from scipy.spatial.transform import Rotation
+
+    b, v, h, w = 2, 3, 6, 5
+    own = rng.normal(size=(b, v, h, w, 3))
+    R = Rotation.random(b * v, random_state=3).as_matrix().reshape(b, v, 3, 3)
+    t = rng.normal(size=(b, v, 3))
+    cam0 = np.einsum("bvij,bvhwj->bvhwi", R, own) + t[:, :, None, None]
+    weights = rng.uniform(0.0, 1.0, size=(b, v, h, w))
+    noisy = cam0 + rng.normal(scale=0.05, size=cam0.shape)
+    T = procrustes_cam0_from_cam(*(torch.from_numpy(x) for x in (own, noisy, weights))).numpy()
+    for i in range(b):
+        np.testing.assert_allclose(T[i, 0], np.eye(4), atol=1e-12)  # view 0 is the shared frame
+        for j in range(1, v):
+            ref = _procrustes_reference(own[i, j].reshape(-1, 3), noisy[i, j].reshape(-1, 3), weights[i, j].ravel())
+            np.testing.assert_allclose(T[i, j], ref, atol=1e-9)
+    exact = procrustes_cam0_from_cam(*(torch.from_numpy(x) for x in (own, cam0, weights))).numpy()
+    np.testing.assert_allclose(exact[:, 1:, :3, :3], R[:, 1:], atol=1e-9)
+    np.testing.assert_allclose(exact[:, 1:, :3, 3], t[:, 1:], atol=1e-9)
+    # a mirrored target still gives a rotation (det +1), not the reflection
+    mirrored = procrustes_cam0_from_cam(*(torch.from_numpy(x) for x in (own, cam0 * [1, 1, -1], weights))).numpy()
+    np.testing.assert_allclose(np.linalg.det(mirrored[..., :3, :3]), 1.0, atol=1e-9)
+
+
+def test_shared_points_start_as_the_camera_head_and_load_old_weights():
+    """A shared-points network with zero-initialized shared head gives the camera token's poses, and a
+    checkpoint without the head loads into it (only ``shared_unpatch`` missing, as --init-from allows)."""
+    old, new = tiny_model(seed=1), tiny_model(seed=2, shared_points=True)
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert unexpected == [] and missing and all(k.startswith("shared_unpatch.") for k in missing)
+    with torch.no_grad():
+        for m in (old, new):
+            m.camera_head[-1].bias.copy_(torch.tensor([0.9, 0.3, -0.2, 0.1, 0.2, -0.1, 0.3, 0.0]))
+        x = torch.rand(2, 3, 3, 32, 32)
+        a, c = old(x), new(x)
+    torch.testing.assert_close(c.cam0_from_cam, a.cam0_from_cam, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(c.points_cam0, a.points_cam0, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(c.points_shared[:, 0], c.points_own[:, 0])
 
 
 def test_quaternion_matrix_matches_frames_reference(rng):

@@ -55,6 +55,26 @@ def test_overfitting_one_scene_drops_loss_10x(fake_root):
     assert last < first / 10.0, (first, last)
 
 
+def test_shared_points_learn_the_relative_pose_of_one_scene(fake_root):
+    """The shared-frame point term alone moves the pose: view 1's Procrustes pose (no gradient of its own)
+    goes from the camera head's start to the true relative pose when one scene is fitted."""
+    cfg = preset("tiny")
+    ds = ObjectDataset(fake_root, cfg.data, "train")
+    batch = collate([ds[(1, 0, 2)]])
+    torch.manual_seed(0)
+    model = ReconNet(dataclasses.replace(cfg.model, shared_points=True))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    rot = []
+    for _ in range(300):
+        terms = compute_losses(model(batch["images"]), batch, cfg.loss, torch.Generator().manual_seed(0))
+        opt.zero_grad()
+        terms["total"].backward()
+        opt.step()
+        rot.append(float(terms["rot_deg"]))
+    assert rot[0] > 20.0 and rot[-1] < rot[0] / 4.0, (rot[0], rot[-1])
+    assert float(terms["shared_err"]) < 0.1
+
+
 def test_sampler_is_deterministic_and_shares_views_across_ranks():
     cfg = dataclasses.replace(preset("tiny"), batch_size=3)
     s0, s1 = StepBatchSampler(10, cfg, 0, 2, 0), StepBatchSampler(10, cfg, 1, 2, 0)
