@@ -6,6 +6,10 @@ Every field of :class:`~polysense.model.reconstruction.config.ReconstructConfig`
 ``config``, or a JSON object of fields) and the other flags override it. ``--progress-jsonl`` prints one JSON
 object per line, ``{"stage": str, "progress": float}``, and finally ``{"done": true, "outputs": {...}}`` (or
 ``{"done": false, "error": str}``): the contract of the Blender add-on's external Python.
+
+A sensor checkpoint (e.g. ``--checkpoint model/checkpoints/polysense_small_pol.safetensors``) also reads each
+view's sensor images: ``--dolp FILES --aolp FILES`` (polarization) and / or ``--lidar-depth FILES`` (a sparse
+z-depth EXR per view, 0 or inf = no return), one file per image in the images' order (docs/multisensor.md).
 """
 
 from __future__ import annotations
@@ -31,6 +35,12 @@ class ReconstructArgs:
     out: Annotated[Path, tyro.conf.arg(aliases=["-o"])]
     """Output folder."""
     config: Annotated[ReconstructConfig, tyro.conf.arg(name="", prefix_name=False)] = ReconstructConfig()
+    dolp: tuple[Path, ...] = ()
+    """Degree-of-linear-polarization EXRs, one per image in the same order (a polarization checkpoint)."""
+    aolp: tuple[Path, ...] = ()
+    """Angle-of-linear-polarization EXRs (radians), one per image in the same order (a polarization checkpoint)."""
+    lidar_depth: tuple[Path, ...] = ()
+    """Sparse LiDAR z-depth EXRs (dataset units; 0 or inf = no return), one per image (a LiDAR checkpoint)."""
     progress_jsonl: bool = False
     """Print JSON progress lines on stdout."""
 
@@ -55,7 +65,7 @@ def _pop_config_file(argv: list[str]) -> tuple[list[str], ReconstructConfig]:
 
 
 def cli_main(argv: list[str] | None = None) -> int:
-    from polysense.model.reconstruction.reconstruct import reconstruct_files
+    from polysense.model.reconstruction.reconstruct import reconstruct_files, view_sensors
 
     argv = list(sys.argv[1:] if argv is None else argv)
     jsonl = "--progress-jsonl" in argv
@@ -82,7 +92,8 @@ def cli_main(argv: list[str] | None = None) -> int:
             print(json.dumps({"stage": stage, "progress": round(float(frac), 4)}), flush=True)
 
     try:
-        written = reconstruct_files(list(args.images), args.out, args.config, progress=progress)
+        sensors = view_sensors(len(args.images), args.dolp, args.aolp, args.lidar_depth)
+        written = reconstruct_files(list(args.images), args.out, args.config, progress=progress, sensors=sensors)
     except (ValueError, FileNotFoundError) as exc:
         return fail(str(exc))
     if args.progress_jsonl:

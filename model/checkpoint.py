@@ -9,6 +9,11 @@ files say: the config's fields (types and ranges), the safetensors header (float
 config describes (built with its parameters counted, stopped once they exceed the file's tensors), its tensor
 names and shapes against the header, then every weight for NaN / inf. A bad file raises
 :class:`~polysense.core.errors.InputError` naming it.
+
+Sensor channels: a network with ``in_channels`` > 3 reads extra channels after RGB (model/training/data.py:
+polarization 3, then LiDAR 2). The JSON's ``meta["sensors"]`` (e.g. ``["polarization"]``) says which;
+:func:`checkpoint_sensors` reads it, and for a checkpoint without the entry (those ``polysense train`` wrote)
+infers it from ``in_channels``, which is unambiguous: 3 RGB, 6 polarization, 5 LiDAR, 8 both.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import dataclasses
 import json
 import math
 import os
+from itertools import combinations
 from pathlib import Path
 
 import torch
@@ -24,9 +30,13 @@ import torch
 from polysense.core.atomic_write import atomic_path, write_json_atomic
 from polysense.core.errors import InputError
 from polysense.model.network import ModelConfig, ReconNet
+from polysense.model.training.data import extra_channels
 
 #: The shipped checkpoint (trained with ``polysense train --preset cpu``).
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "polysense_small.safetensors"
+#: The shipped RGB + polarization option (DEFAULT_CHECKPOINT fine-tuned 300 steps with DoLP / AoLP inputs,
+#: docs/multisensor.md); not the default: it measured no better.
+POLARIZATION_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("polysense_small_pol.safetensors")
 
 
 def config_path(weights_path: str | os.PathLike) -> Path:
@@ -144,6 +154,53 @@ def load_model_config(path: str | os.PathLike) -> tuple[ModelConfig, dict]:
         raise InputError(f"{cpath}: malformed checkpoint config ({exc})") from exc
     meta = data.get("meta", {})
     return cfg, meta if isinstance(meta, dict) else {}
+
+
+#: The sensors whose channels follow RGB, in the order the network sees them (model/training/data.py).
+SENSOR_ORDER = ("polarization", "lidar")
+
+
+def sensors_for_in_channels(in_channels: int) -> tuple[str, ...] | None:
+    """The sensors (in :data:`SENSOR_ORDER`) whose channels make ``in_channels`` with RGB; None: no combination."""
+    for k in range(len(SENSOR_ORDER) + 1):
+        for combo in combinations(SENSOR_ORDER, k):
+            if 3 + extra_channels(combo) == in_channels:
+                return combo
+    return None
+
+
+def checkpoint_sensors(cfg: ModelConfig, meta: dict, source: str = "<in-memory model>") -> tuple[str, ...]:
+    """The sensors a checkpoint's extra input channels are, in :data:`SENSOR_ORDER`: ``meta["sensors"]`` checked
+    against ``cfg.in_channels``, or without that entry inferred from ``in_channels`` (module docstring).
+    ``source`` (the JSON's path) names the file in the InputError a mismatch raises."""
+    given = meta.get("sensors")
+    if given is None:
+        inferred = sensors_for_in_channels(cfg.in_channels)
+        if inferred is None:
+            raise InputError(
+                f"{source}: in_channels {cfg.in_channels} is no combination of RGB (3) + polarization (3) + "
+                "LiDAR (2), and meta has no 'sensors' entry naming the extra channels"
+            )
+        return inferred
+    if not isinstance(given, list) or not all(isinstance(x, str) for x in given) or len(set(given)) != len(given):
+        raise InputError(f"{source}: meta 'sensors' must be a list of distinct sensor names, got {str(given)[:80]}")
+    unknown = sorted(set(given) - set(SENSOR_ORDER))
+    if unknown:
+        raise InputError(f"{source}: meta 'sensors' names unknown sensors {unknown}; known: {list(SENSOR_ORDER)}")
+    sensors = tuple(s for s in SENSOR_ORDER if s in given)
+    if 3 + extra_channels(sensors) != cfg.in_channels:
+        raise InputError(
+            f"{source}: meta 'sensors' {list(sensors)} make {3 + extra_channels(sensors)} input channels, "
+            f"model_config says in_channels {cfg.in_channels}"
+        )
+    return sensors
+
+
+def load_sensors(path: str | os.PathLike | None = None) -> tuple[str, ...]:
+    """:func:`checkpoint_sensors` of the checkpoint ``path`` (default: the shipped one), from its JSON."""
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    cfg, meta = load_model_config(path)
+    return checkpoint_sensors(cfg, meta, str(config_path(path)))
 
 
 _FLOAT_DTYPES = ("F16", "BF16", "F32", "F64")

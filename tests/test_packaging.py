@@ -80,3 +80,17 @@ def test_wheel_contains_and_imports_the_packages(tmp_path):
     assert r.returncode == 0, r.stderr
     for line in r.stdout.split():
         assert line.startswith(str(target)), line
+
+
+def test_package_data_ships_every_checkpoint():
+    """Every checkpoint in model/checkpoints/ (the default and the polarization option), weights and JSON, is
+    matched by the package data the wheel includes."""
+    import fnmatch
+    import tomllib
+
+    globs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"][
+        "polysense.model"
+    ]
+    files = sorted(p.relative_to(REPO / "model").as_posix() for p in (REPO / "model" / "checkpoints").iterdir())
+    assert {"checkpoints/polysense_small_pol.safetensors", "checkpoints/polysense_small_pol.json"} <= set(files)
+    assert [f for f in files if not any(fnmatch.fnmatch(f, g) for g in globs)] == []

@@ -1,14 +1,19 @@
 """Files of a reconstruction: :func:`reconstruct_files` writes what ``polysense reconstruct`` writes.
 
     polysense reconstruct a.png b.jpg -o out/ [--checkpoint PATH] [--max-gaussians N] [--no-merge] [--progress-jsonl]
+    polysense reconstruct a.png b.png --dolp a_dolp.exr b_dolp.exr --aolp a_aolp.exr b_aolp.exr \
+        --checkpoint model/checkpoints/polysense_small_pol.safetensors -o out/
+
+A sensor checkpoint reads each view's sensor images too (:func:`view_sensors`: ``--dolp`` / ``--aolp`` /
+``--lidar-depth``, one file per image, same order; model/reconstruction/views.py prepares them as training does).
 
 Outputs: ``gaussians.ply`` (standard 3DGS layout), ``cameras.json`` (dataset convention; the world is the
 reference camera's OpenCV frame, ``report.json``'s ``reference_view``), ``mesh.glb`` / ``mesh.ply`` (vertex
 colours; :func:`result_mesh`: with registered poses the TSDF takes only the reference view's depth, with given
 poses every view's), ``report.json`` (timings per stage, counts, peak memory, device, whether merging ran, each
-view's registration (method, score, silhouette cost, trusted), the views left out, and the resolved
-:class:`ReconstructConfig`). With merging disabled or unavailable the written PLY is the pixel-aligned + query
-set without Gaussians below opacity 0.02 (mostly background pixels).
+view's registration (method, score, silhouette cost, trusted), the views left out, the checkpoint's sensors
+and their input files, and the resolved :class:`ReconstructConfig`). With merging disabled or unavailable the
+written PLY is the pixel-aligned + query set without Gaussians below opacity 0.02 (mostly background pixels).
 
 This module is also the reconstruction's public face: :class:`ReconstructConfig` (config.py),
 :func:`prepare_view` (views.py), :class:`Result` and :func:`result_mesh` (result.py) and the
@@ -34,7 +39,7 @@ from polysense.model.reconstruction.config import OUTPUT_KINDS, ReconstructConfi
 from polysense.model.reconstruction.mesh_extract import write_mesh
 from polysense.model.reconstruction.reconstructor import Progress, Reconstructor, model_intrinsics
 from polysense.model.reconstruction.result import Result, result_mesh
-from polysense.model.reconstruction.views import ImageInput, PreparedView, prepare_view
+from polysense.model.reconstruction.views import ImageInput, PreparedView, ViewSensors, prepare_view
 
 __all__ = [
     "OUTPUT_KINDS",
@@ -43,10 +48,12 @@ __all__ = [
     "ReconstructConfig",
     "Reconstructor",
     "Result",
+    "ViewSensors",
     "model_intrinsics",
     "prepare_view",
     "reconstruct_files",
     "result_mesh",
+    "view_sensors",
     "write_ply",
 ]
 
@@ -68,6 +75,31 @@ def write_ply(path: Path, g: GaussianSet) -> Path:
     )
 
 
+def view_sensors(
+    n_images: int,
+    dolp: Sequence[str | os.PathLike] = (),
+    aolp: Sequence[str | os.PathLike] = (),
+    lidar_depth: Sequence[str | os.PathLike] = (),
+) -> list[ViewSensors] | None:
+    """Per-image :class:`ViewSensors` from the CLI's file lists (each empty or one file per image, in the images'
+    order); None when all are empty. A list of another length raises ValueError naming its flag and the counts."""
+    lists = {"--dolp": list(dolp), "--aolp": list(aolp), "--lidar-depth": list(lidar_depth)}
+    for flag, files in lists.items():
+        if files and len(files) != n_images:
+            raise ValueError(f"{flag}: {len(files)} files for {n_images} images (one per image, in the same order)")
+    if not any(lists.values()):
+        return None
+    pick = lambda files, i: Path(files[i]) if files else None  # noqa: E731
+    return [
+        ViewSensors(
+            dolp=pick(lists["--dolp"], i),
+            aolp_rad=pick(lists["--aolp"], i),
+            lidar_depth_z=pick(lists["--lidar-depth"], i),
+        )
+        for i in range(n_images)
+    ]
+
+
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
@@ -78,8 +110,12 @@ def reconstruct_files(
     config: ReconstructConfig | None = None,
     progress: Progress | None = None,
     reconstructor: Reconstructor | None = None,
+    sensors: Sequence[ViewSensors] | None = None,
 ) -> dict[str, str]:
     """Reconstruct ``image_paths`` into ``out_dir``; returns ``{output name: written path}`` (report included).
+
+    ``sensors``: one :class:`ViewSensors` per image for a sensor checkpoint (:func:`view_sensors` makes them
+    from file lists; see :meth:`Reconstructor.reconstruct`); their files are listed in cameras.json and the report.
 
     ``config``: every setting (None: ``reconstructor``'s, or the defaults); ``config.outputs`` says which files,
     ``config.poses`` / ``config.pose_scale`` give known poses (model/reconstruction/known_poses.py) instead of the
@@ -104,7 +140,9 @@ def reconstruct_files(
         progress,
         None if world_from_cam is None else known_poses.relative_poses(world_from_cam),
         config.fitted_pose_scale,
+        sensors,
     )
+    sensor_files = [_sensor_files(s) for s in (sensors or [None] * len(image_paths))]
     timings.update(result.timings_s)
     written: dict[str, str] = {}
     report_extra: dict = {}
@@ -124,7 +162,7 @@ def reconstruct_files(
         progress("write_gaussians", 1.0)
     if "cameras" in outputs:
         t0 = time.perf_counter()
-        files = {i: {"rgb": str(Path(p).resolve())} for i, p in enumerate(image_paths)}
+        files = {i: {"rgb": str(Path(p).resolve()), **sensor_files[i]} for i, p in enumerate(image_paths)}
         data = dataset_format.cameras_json(
             result.cameras,
             files,
@@ -164,7 +202,9 @@ def reconstruct_files(
     report = {
         "inputs": [str(p) for p in image_paths],
         "views": len(image_paths),
+        **({"sensor_inputs": sensor_files} if sensors is not None else {}),
         "checkpoint": checkpoint_name,
+        "sensors": list(rec.sensors),
         "model_image_size": rec.cfg.image_size,
         "device": str(rec.device),
         "torch_threads": torch.get_num_threads(),
@@ -189,3 +229,12 @@ def reconstruct_files(
     written["report"] = str(out_dir / "report.json")
     progress("done", 1.0)
     return written
+
+
+def _sensor_files(sensors: ViewSensors | None) -> dict[str, str]:
+    """``{key: absolute path}`` of one view's sensor images given as files (``dolp`` / ``aolp`` as the dataset's
+    cameras.json names them, ``lidar_depth``)."""
+    if sensors is None:
+        return {}
+    named = {"dolp": sensors.dolp, "aolp": sensors.aolp_rad, "lidar_depth": sensors.lidar_depth_z}
+    return {k: str(Path(v).resolve()) for k, v in named.items() if isinstance(v, (str, os.PathLike))}

@@ -20,6 +20,7 @@ at the end (:meth:`Reconstructor._in_input_order`). Every setting is a field of
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 import zlib
 from collections.abc import Callable, Sequence
@@ -42,7 +43,7 @@ from polysense.model.reconstruction import known_poses
 from polysense.model.reconstruction.config import ReconstructConfig
 from polysense.model.reconstruction.hull_fusion import fuse_into_hull, fusion_masks
 from polysense.model.reconstruction.result import Result
-from polysense.model.reconstruction.views import ImageInput, PreparedView, prepare_view
+from polysense.model.reconstruction.views import SENSOR_INPUTS, ImageInput, PreparedView, ViewSensors, prepare_view
 
 Progress = Callable[[str, float], None]
 UNMERGED_MIN_OPACITY = 0.02
@@ -52,9 +53,17 @@ _MIN_CARVE_PIXELS = 10
 class Reconstructor:
     """Holds a loaded model; ``reconstruct(images)`` runs it, ``add_views(images)`` extends the last result."""
 
-    def __init__(self, config: ReconstructConfig | None = None, *, model: ReconNet | None = None) -> None:
+    def __init__(
+        self,
+        config: ReconstructConfig | None = None,
+        *,
+        model: ReconNet | None = None,
+        sensors: tuple[str, ...] | None = None,
+    ) -> None:
         """``config``: every setting (None: the defaults); the network is loaded from ``config.checkpoint`` on
-        ``config.device`` unless ``model`` is given (then ``config.checkpoint`` is only what reports name)."""
+        ``config.device`` unless ``model`` is given (then ``config.checkpoint`` is only what reports name).
+        ``sensors``: what ``model``'s extra input channels are (None: inferred from its ``in_channels``,
+        :func:`polysense.model.checkpoint.checkpoint_sensors`); a loaded checkpoint's come from its JSON."""
         if config is not None and not isinstance(config, ReconstructConfig):
             raise TypeError(
                 "Reconstructor takes a ReconstructConfig (model/reconstruction/config.py), e.g. "
@@ -64,8 +73,13 @@ class Reconstructor:
         """The settings (frozen); :meth:`with_config` gives a Reconstructor with others on the same network."""
         if model is not None:
             self.model, self.cfg = model.eval(), model.cfg
+            self.checkpoint_name = str(self.config.checkpoint or "<in-memory model>")
+            self.sensors = ckpt.checkpoint_sensors(self.cfg, {} if sensors is None else {"sensors": list(sensors)})
         else:
             self.model, self.cfg = ckpt.load_model(self.config.checkpoint, self.config.device)
+            self.checkpoint_name = str(self.config.checkpoint or ckpt.DEFAULT_CHECKPOINT)
+            self.sensors = ckpt.load_sensors(self.config.checkpoint)
+        """The sensors whose channels the network reads after RGB (polarization before lidar; () for RGB)."""
         self.device = torch.device(self.config.device)
         self.reference_info: dict = {}
         """The last choice (report.json's ``reference``): the chosen input view and, per view, its foreground
@@ -78,7 +92,7 @@ class Reconstructor:
     def with_config(self, config: ReconstructConfig) -> Reconstructor:
         """A Reconstructor with ``config`` on this one's network (no reload; ``config.checkpoint`` and
         ``config.device`` are not looked at), with no views yet."""
-        return Reconstructor(config, model=self.model)
+        return Reconstructor(config, model=self.model, sensors=self.sensors)
 
     @property
     def model_config(self) -> ModelConfig:
@@ -90,6 +104,7 @@ class Reconstructor:
         progress: Progress | None = None,
         cam0_from_cam: np.ndarray | None = None,
         pose_scale: float | None = 1.0,
+        sensors: Sequence[ViewSensors | None] | None = None,
     ) -> Result:
         """Reconstruct from these images; forgets earlier views. The output frame is the reference view's (see
         the ``reference`` attribute; the first image with ``reference="first"`` or given poses).
@@ -98,11 +113,16 @@ class Reconstructor:
         from a file); they replace the network's poses and the registration. The evaluation uses it for its
         ground-truth-pose upper bound (``--oracle-poses``). ``pose_scale`` multiplies their translations:
         1.0 when they are in the dataset's units (normalized objects, largest side 1: the model predicts at
-        that scale), None to fit it (:func:`polysense.model.reconstruction.known_poses.fit_translation_scale`)."""
+        that scale), None to fit it (:func:`polysense.model.reconstruction.known_poses.fit_translation_scale`).
+
+        ``sensors``: one :class:`~polysense.model.reconstruction.views.ViewSensors` per image (same order) for a
+        sensor checkpoint (:attr:`sensors`): every view needs the inputs of every sensor it reads, else
+        ValueError naming the checkpoint and what is missing (never silently zero); an RGB checkpoint given
+        any raises too."""
         if len(images) == 0:
             raise ValueError("model/reconstruction/reconstruct.py: reconstruct needs at least one image")
         self.views = []
-        return self.add_views(images, progress, cam0_from_cam, pose_scale)
+        return self.add_views(images, progress, cam0_from_cam, pose_scale, sensors)
 
     def add_views(
         self,
@@ -110,19 +130,22 @@ class Reconstructor:
         progress: Progress | None = None,
         cam0_from_cam: np.ndarray | None = None,
         pose_scale: float | None = 1.0,
+        sensors: Sequence[ViewSensors | None] | None = None,
     ) -> Result:
         """Add views and return the updated reconstruction (view 0 stays the reference frame).
 
         The network attends jointly over all views, so it reruns on every view so far; merging then runs on
-        the new pixel set. ``cam0_from_cam``: known poses of *all* views so far (see :meth:`reconstruct`).
+        the new pixel set. ``cam0_from_cam``: known poses of *all* views so far; ``sensors``: those of the new
+        ``images`` (see :meth:`reconstruct`).
         """
         progress = progress or (lambda stage, frac: None)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         progress("load_images", 0.0)
         start = len(self.views)
-        for i, img in enumerate(images):
-            self.views.append(prepare_view(img, self.cfg.image_size, start + i))
+        per_view = self._check_sensor_inputs(images, sensors, start)
+        for i, (img, vs) in enumerate(zip(images, per_view)):
+            self.views.append(prepare_view(img, self.cfg.image_size, start + i, vs, self.sensors))
             progress("load_images", (i + 1) / len(images))
         timings["load_images"] = time.perf_counter() - t0
 
@@ -147,8 +170,11 @@ class Reconstructor:
         cfg = self.config.reference_view
         x = self._network_input(self.views)[0]  # [V, C, S, S]
         v = len(self.views)
+        mirrored = torch.flip(x, dims=[-1])
+        if "polarization" in self.sensors:  # a left-right mirror maps AoLP to pi - AoLP: sin(2 AoLP) changes sign
+            mirrored[:, 5] = -mirrored[:, 5]  # channels: RGB, DoLP, cos 2 AoLP DoLP, sin 2 AoLP DoLP, ...
         with torch.inference_mode():  # every view alone, and mirrored left-right: [2V, 1, ...]
-            single = self.model(torch.cat([x, torch.flip(x, dims=[-1])])[:, None])
+            single = self.model(torch.cat([x, mirrored])[:, None])
         fg_px = [int((single.fg_prob[b, 0] > 0.5).sum()) for b in range(v)]
         cand = rv.candidate_views(np.asarray(fg_px), cfg)
 
@@ -263,10 +289,53 @@ class Reconstructor:
             )
         return mode
 
+    def _check_sensor_inputs(
+        self, images: Sequence[ImageInput], sensors: Sequence[ViewSensors | None] | None, start: int
+    ) -> list[ViewSensors]:
+        """One ViewSensors per image, once they match the checkpoint's sensors; else ValueError naming the
+        checkpoint, the views and the inputs missing (or not read)."""
+        if sensors is not None and len(sensors) != len(images):
+            raise ValueError(f"sensors: {len(sensors)} entries for {len(images)} images (one per image, same order)")
+        per_view = [s or ViewSensors() for s in (sensors or [None] * len(images))]
+        needed = [name for sensor in self.sensors for name in SENSOR_INPUTS[sensor]]
+
+        def views_where(names: list[str], given: bool) -> dict[str, list[str]]:
+            """{input name: the views (index and source) where it is given / not given}."""
+            out: dict[str, list[str]] = {}
+            for i, (img, vs) in enumerate(zip(images, per_view)):
+                src = str(img) if isinstance(img, (str, os.PathLike)) else f"<array {start + i}>"
+                for name in names:
+                    if (name in vs.given()) == given:
+                        out.setdefault(name, []).append(f"{start + i} ({src})")
+            return out
+
+        unread = views_where([n for names in SENSOR_INPUTS.values() for n in names if n not in needed], given=True)
+        if unread:
+            reads = f"reads {' and '.join(self.sensors)} channels only" if self.sensors else "is an RGB checkpoint"
+            raise ValueError(
+                f"{self.checkpoint_name} {reads} (in_channels {self.cfg.in_channels}), but sensor inputs it does not "
+                "read were given: " + "; ".join(_for_views(n, v) for n, v in unread.items())
+            )
+        missing = views_where(needed, given=False)
+        if missing:
+            raise ValueError(
+                f"{self.checkpoint_name} reads {' and '.join(self.sensors)} channels (in_channels "
+                f"{self.cfg.in_channels}); missing: "
+                + "; ".join(_for_views(n, v) for n, v in missing.items())
+                + " (polysense reconstruct: one file per image, same order; Reconstructor.reconstruct: "
+                "sensors=[ViewSensors(...)]). Without them use an RGB checkpoint (the default)."
+            )
+        return per_view
+
     def _network_input(self, views: list[PreparedView]) -> torch.Tensor:
-        x = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2)[None]  # [1, V, 3, S, S]
-        if self.cfg.in_channels > 3:
-            x = torch.cat([x, torch.zeros(1, x.shape[1], self.cfg.in_channels - 3, *x.shape[3:])], 2)
+        """[1, V, in_channels, S, S]: each view's RGB, then its sensor channels (prepared with the view)."""
+        chans = [v.image if v.extras is None else np.concatenate([v.image, v.extras], -1) for v in views]
+        x = torch.from_numpy(np.stack(chans)).permute(0, 3, 1, 2)[None]
+        if x.shape[2] != self.cfg.in_channels:
+            raise ValueError(
+                f"{self.checkpoint_name}: the network takes {self.cfg.in_channels} input channels, the views "
+                f"have {x.shape[2]} (RGB + {list(self.sensors)})"
+            )
         return x.to(self.device)
 
     def _result(
@@ -405,6 +474,11 @@ class Reconstructor:
         timings["merge"] = time.perf_counter() - t0
         progress("merge", 1.0)
         return g, False
+
+
+def _for_views(name: str, views: list[str]) -> str:
+    """``--dolp for views 0 (a.png), 1 (b.png)``: a sensor input (as its CLI flag) and the views it concerns."""
+    return f"--{name.replace('_', '-')} for view{'s' if len(views) > 1 else ''} {', '.join(views)}"
 
 
 def _trusted(info: list[dict], v: int) -> np.ndarray:

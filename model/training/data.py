@@ -256,8 +256,7 @@ def load_object(obj_dir: Path, cfg: DataConfig) -> ObjectViews:
             if "dolp" in f and "aolp" in f:
                 dolp = resize_nearest(crop(_read_single_channel_exr(obj_dir / f["dolp"])), size)
                 aolp = resize_nearest(crop(_read_single_channel_exr(obj_dir / f["aolp"])), size)
-                ex[..., 0] = np.clip(np.nan_to_num(dolp), 0, 1)
-                ex[..., 1], ex[..., 2] = np.cos(2 * aolp) * ex[..., 0], np.sin(2 * aolp) * ex[..., 0]
+                ex[..., 0:3] = polarization_channels(dolp, aolp)
             c += 3
         if "lidar" in cfg.sensors:
             if lidar_world is not None:
@@ -301,6 +300,15 @@ def _lidar_points(obj_dir: Path, meta: dict) -> np.ndarray | None:
                         pts.append(np.asarray(z[name], np.float64).reshape(-1, 3))
                         break
     return np.concatenate(pts) if pts else None
+
+
+def polarization_channels(dolp: np.ndarray, aolp_rad: np.ndarray) -> np.ndarray:
+    """The 3 polarization input channels [...,3] from DoLP [...] and AoLP [...] (radians): DoLP clipped to [0, 1]
+    (NaN as 0), cos(2 AoLP) DoLP, sin(2 AoLP) DoLP (the angle doubled: AoLP is defined modulo pi). Inference
+    prepares its views with this same function (model/reconstruction/views.py)."""
+    d = np.clip(np.nan_to_num(np.asarray(dolp, np.float32)), 0, 1)
+    a = np.asarray(aolp_rad, np.float32)
+    return np.stack([d, np.cos(2 * a) * d, np.sin(2 * a) * d], -1)
 
 
 def sparse_depth_image(points_world: np.ndarray, K_px: np.ndarray, world_from_cam: np.ndarray, size: int) -> np.ndarray:
