@@ -20,6 +20,11 @@ Reading order (nanoGPT style, top to bottom):
    (:func:`with_poses` recomposes them for other poses, e.g. test-time registered ones). Geometry and pose
    are separate outputs on purpose: own-frame geometry is single-view and learnable, the relative pose of
    unposed views is the hard part; known poses replace it at inference (model/reconstruction/hull_fusion.py).
+5b. With ``shared_points`` (DUSt3R's shared-frame point map): each patch token is also unpatchified into every
+   pixel's point in **view 0's** frame (an offset from the camera head's placement) and a confidence, and each
+   view's ``cam0_from_cam`` is the weighted Procrustes fit of its own-frame points onto those
+   (:func:`procrustes_cam0_from_cam`, closed form, no gradient): every pixel supervises the pose through the
+   shared-point loss, so it cannot collapse to one mean camera the way the camera token's pose did.
 6. ``num_queries`` learned 3D query tokens that cross-attend to all view tokens (and self-attend) and each
    emit ``gaussians_per_query`` Gaussians anywhere in space, placed relative to the object's anchor (the
    foreground-weighted mean of view 0's points): this is how surfaces no input view sees get Gaussians.

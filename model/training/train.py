@@ -5,7 +5,9 @@
 
 Presets (``--preset``; any field can still be overridden on the command line):
 * ``tiny``: a few-thousand-parameter model on 32^2 images, for tests;
-* ``cpu``: the shipped checkpoint's recipe: default ModelConfig (64^2, ~4.4 M parameters), batch 4, 1-8 views;
+* ``cpu``: release 0.2's checkpoint recipe: default ModelConfig (64^2, ~4.4 M parameters), batch 4, 1-6 views;
+* ``cpu_shared``: the shared-frame point map (``ModelConfig.shared_points``) fine-tuned from ``cpu`` weights
+  (``--init-from``), 2-6 views per item (a pose needs two), the shared-point term at weight 2;
 * ``gpu``: the same network, larger batch and more steps (CUDA, nccl under torchrun).
 
 Every step draws one number of views n in [min_views, max_views] (shared by all ranks) and, per item, a
@@ -113,6 +115,15 @@ def preset(name: str) -> TrainConfig:
         )
     if name == "cpu":
         return TrainConfig(steps=9000, lr=1e-3, data=DataConfig(max_views=6), loss=LossConfig(camera=0.1, fg=1.0))
+    if name == "cpu_shared":  # the shared-frame point map, fine-tuned from the ``cpu`` weights (--init-from)
+        return TrainConfig(
+            steps=5000,
+            lr=5e-4,
+            model=ModelConfig(shared_points=True),
+            data=DataConfig(max_views=6, min_views=2),
+            loss=LossConfig(camera=0.1, fg=1.0, shared_point=2.0),
+            val_every=1000,
+        )
     if name == "gpu":
         return TrainConfig(
             batch_size=32,
@@ -124,7 +135,7 @@ def preset(name: str) -> TrainConfig:
             num_workers=6,
             val_objects=64,
         )
-    raise ValueError(f"model/training/train.py: unknown preset {name!r}; expected tiny, cpu or gpu")
+    raise ValueError(f"model/training/train.py: unknown preset {name!r}; expected tiny, cpu, cpu_shared or gpu")
 
 
 # --- helpers ---------------------------------------------------------------------------------------
@@ -429,7 +440,11 @@ def train(cfg: TrainConfig) -> dict:
         "world_size": world,
     }
     if is_main:
-        final = ckpt.save_model(run_dir / "model.safetensors", model, meta={"step": step, "train_config": cfg.run_dir})
+        final = ckpt.save_model(
+            run_dir / "model.safetensors",
+            model,
+            meta={"step": step, "train_config": cfg.run_dir, "sensors": list(cfg.data.sensors)},
+        )
         write_curve(run_dir, curve)
         if cfg.export:
             export = Path(cfg.export)
@@ -444,7 +459,7 @@ def train(cfg: TrainConfig) -> dict:
 
 
 def cli_main(argv: list[str] | None = None) -> int:
-    """``polysense train [--preset tiny|cpu|gpu] [fields ...]`` (tyro CLI over TrainConfig)."""
+    """``polysense train [--preset tiny|cpu|cpu_shared|gpu] [fields ...]`` (tyro CLI over TrainConfig)."""
     import sys
 
     import tyro
@@ -464,7 +479,7 @@ def cli_main(argv: list[str] | None = None) -> int:
         TrainConfig,
         default=preset(name),
         args=args,
-        description=f"Train the polysense reconstruction model (preset {name!r}; --preset tiny|cpu|gpu).",
+        description=f"Train the polysense reconstruction model (preset {name!r}; --preset tiny|cpu|cpu_shared|gpu).",
     )
     summary = train(cfg)
     if int(os.environ.get("RANK", "0")) == 0:
