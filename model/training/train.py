@@ -117,7 +117,7 @@ def preset(name: str) -> TrainConfig:
         return TrainConfig(steps=9000, lr=1e-3, data=DataConfig(max_views=6), loss=LossConfig(camera=0.1, fg=1.0))
     if name == "cpu_shared":  # the shared-frame point map, fine-tuned from the ``cpu`` weights (--init-from)
         return TrainConfig(
-            steps=5000,
+            steps=3000,
             lr=5e-4,
             model=ModelConfig(shared_points=True),
             data=DataConfig(max_views=6, min_views=2),
