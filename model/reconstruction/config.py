@@ -44,12 +44,6 @@ class ReconstructConfig:
     Gaussians: the other views shape it through the network's cross-view attention and the choice of the
     reference, but are not placed (the network's relative pose is not usable, and test-time registration was
     measured to cost F-score and time: docs/probes/pose_free_without_registration.py)."""
-    pose_free_views: Literal["auto", "reference", "network", "network_fused"] = "auto"
-    """How views are placed without given poses (two or more views): "reference" as described above; "network"
-    places every view by the network's own poses (a checkpoint with ``ModelConfig.shared_points``: each view's
-    Procrustes fit onto the shared-frame point map, model/network.py) and merges them; "network_fused"
-    also fuses them into the visual hull of the others' predicted masks, as given poses are. "auto": "network"
-    for a shared-points checkpoint, "reference" otherwise (a camera-token pose is not usable)."""
     carve_dilate_px: int | None = 2
     """Multi-view silhouette carving before merging, with given poses only (model/reconstruction/silhouette.py):
     Gaussians that project onto the predicted background of another view, its mask grown by this many pixels,
@@ -84,10 +78,6 @@ class ReconstructConfig:
         bad: list[str] = []
         if self.reference not in ("consensus", "first"):
             bad.append(f"reference must be 'consensus' or 'first', got {self.reference!r}")
-        if self.pose_free_views not in ("auto", "reference", "network", "network_fused"):
-            bad.append(
-                f"pose_free_views must be 'auto', 'reference', 'network' or 'network_fused', got {self.pose_free_views!r}"
-            )
         unknown = [o for o in self.outputs if o not in OUTPUT_KINDS]
         if unknown or not self.outputs:
             bad.append(f"outputs must be a non-empty subset of {', '.join(OUTPUT_KINDS)}, got {list(self.outputs)}")

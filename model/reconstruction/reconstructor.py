@@ -248,14 +248,11 @@ class Reconstructor:
                 }
                 for i in range(v)
             ]
-        elif v > 1 and self.pose_free_placement() != "reference":  # every view by the network's own pose
-            info = [{"view": i, "method": "reference" if i == 0 else "network", "trusted": True} for i in range(v)]
         elif v > 1:  # pose-free: the reference view (network row 0) and the queries make the output
             info = [{"view": i, "method": "reference" if i == 0 else "not placed", "trusted": i == 0} for i in range(v)]
         trusted = _trusted(info, v)
 
-        fuse = v > 1 and self.config.fuse_into_hull
-        fuse &= cam0_from_cam is not None or self.pose_free_placement() == "network_fused"
+        fuse = cam0_from_cam is not None and v > 1 and self.config.fuse_into_hull
         if fuse:
             t0 = time.perf_counter()
             out, hull_keep = self._fuse_into_hull(out)
@@ -276,18 +273,6 @@ class Reconstructor:
         gaussians, merged = self._merge(carved, progress, timings)
         result = self._result(out, views, trusted, gaussians, pixel_set, merged, timings, given)
         return result, info
-
-    def pose_free_placement(self) -> str:
-        """``config.pose_free_views`` with "auto" resolved for this network ("network" needs shared points)."""
-        mode = self.config.pose_free_views
-        if mode == "auto":
-            return "network" if self.cfg.shared_points else "reference"
-        if mode != "reference" and not self.cfg.shared_points:
-            raise ValueError(
-                f"pose_free_views={mode!r} needs a checkpoint trained with ModelConfig.shared_points "
-                f"({self.config.checkpoint or 'the shipped checkpoint'} has none: its camera-token pose is not usable)"
-            )
-        return mode
 
     def _check_sensor_inputs(
         self, images: Sequence[ImageInput], sensors: Sequence[ViewSensors | None] | None, start: int
