@@ -64,16 +64,24 @@ templates: setup
 bench: setup
 	$(PY) -m polysense.cli bench all
 
-# The shipped checkpoint's whole recipe: generate the training set (~6 min), then train the `cpu` preset
-# (9,000 steps, 1-6 views, ~70 min); 2 CPU cores. Rerunning resumes from runs/cpu/last. The training
-# curve in docs/training/ is the run's own curve.csv/png (written by polysense train), copied.
+# The shipped checkpoint's whole recipe (docs/model_training.md), 2 CPU cores, each step resumable:
+# 1. release 0.2's weights: 450 objects (~6 min), the `cpu` preset (9,000 steps, ~70 min);
+# 2. the same 450 objects rendered at 128² (~40 min) and 4,028 new ones at 64² (seed 100, ~62 min);
+# 3. the `cpu_shared` preset fine-tuned from step 1 on both (3,000 steps, 2-6 views, ~45 min).
+# The training curves in docs/training/ and docs/training/shared/ are the runs' own files, copied.
+TRAIN_GEN := --views 8 --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
+  --points.uniform-count 0 --no-write-glb
 checkpoint: setup
-	$(PY) -m polysense.cli generate --out data/train --count 450 --views 8 --resolution 64 \
-	  --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
-	  --points.uniform-count 0 --no-write-glb --seed 0
-	$(PY) -m polysense.cli train --preset cpu --data-roots data/train --run-dir runs/cpu \
-	  --export model/checkpoints/polysense_small.safetensors
+	$(PY) -m polysense.cli generate --out data/train --count 450 --resolution 64 --seed 0 $(TRAIN_GEN)
+	$(PY) -m polysense.cli train --preset cpu --data-roots data/train --run-dir runs/cpu
 	mkdir -p docs/training && cp runs/cpu/curve.csv runs/cpu/curve.png runs/cpu/train_config.json docs/training/
+	$(PY) -m polysense.cli generate --out data/train128 --count 450 --resolution 128 --seed 0 $(TRAIN_GEN)
+	$(PY) -m polysense.cli generate --out data/train5k --count 4028 --resolution 64 --seed 100 \
+	  --geometry-backend pyrender $(TRAIN_GEN)
+	$(PY) -m polysense.cli train --preset cpu_shared --data-roots data/train5k data/train128 --run-dir runs/shared \
+	  --init-from runs/cpu/model.safetensors --export model/checkpoints/polysense_small.safetensors
+	mkdir -p docs/training/shared && cp runs/shared/curve.csv runs/shared/curve.png runs/shared/train_config.json \
+	  runs/shared/summary.json docs/training/shared/
 
 # The held-out check of this release (docs/eval_test3/PROTOCOL.md, committed before the split existed): data/test3
 # (27 objects, seed 43), every method of polysense compare, then polysense eval pose-free and with ground-truth
