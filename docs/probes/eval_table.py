@@ -38,7 +38,9 @@ def main(paths: list[str]) -> None:
     runs = {p: _by_views(p) for p in paths}
     views = sorted(next(iter(runs.values())))
     multi = [n for n in views if n > 1]
-    print("| eval | strict F@0.05 | strict F@0.02 | ICP F@0.05 | RRA@15 (2+ views) | rot. error deg | merged count | s / object |")
+    print(
+        "| eval | strict F@0.05 | strict F@0.02 | ICP F@0.05 | RRA@15 (2+ views) | rot. error deg | merged count | s / object |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for p, rv in runs.items():
         cols = [
