@@ -13,8 +13,10 @@ SUBCOMMANDS = {
     "generate": ("polysense.cli.generate", "generate a synthetic multi-sensor dataset"),
     "bench": ("polysense.cli.bench", "run a benchmark: generator | polarization | lidar | model | ... | ray | scale"),
     "train": ("polysense.model.training.train", "train the reconstruction model"),
+    "train-pose": ("polysense.model.training.train_orbit_pose", "train the orbit-pose network (relative view pose)"),
     "reconstruct": ("polysense.cli.reconstruct", "images -> gaussians.ply, mesh, cameras"),
     "eval": ("polysense.model.evaluation.evaluate", "evaluate a checkpoint on a dataset"),
+    "eval-pose": ("polysense.model.evaluation.orbit_pose_eval", "relative-pose accuracy of an orbit-pose checkpoint"),
     "compare": ("polysense.cli.compare", "polysense against baselines: strict scores, time, stability"),
 }
 

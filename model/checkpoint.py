@@ -37,6 +37,8 @@ DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "polysense_small.sa
 #: The shipped RGB + polarization option (DEFAULT_CHECKPOINT fine-tuned 300 steps with DoLP / AoLP inputs,
 #: docs/multisensor.md); not the default: it measured no better.
 POLARIZATION_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("polysense_small_pol.safetensors")
+#: The shipped orbit-pose network (model/orbit_pose.py): the pose-free views' cameras.
+ORBIT_POSE_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("orbit_pose.safetensors")
 
 
 def config_path(weights_path: str | os.PathLike) -> Path:

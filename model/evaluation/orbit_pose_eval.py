@@ -1,0 +1,134 @@
+"""``polysense eval-pose``: relative-pose accuracy of an orbit-pose checkpoint on a dataset folder.
+
+Each object is read with the same view permutation as ``polysense eval`` (``evaluate.view_order``), its first
+n views composited over the fixed grey and given to :class:`polysense.model.orbit_pose.OrbitPoseNet`; the
+decoded cameras are scored against the ground truth by ``metrics.camera_errors`` (RRA@15 over all view pairs,
+mean pair rotation error), beside the azimuth within 15 deg of view 0, the elevation error and a constant
+baseline (every view at view 0's pose, the collapsed camera head's answer) on the same pairs. Writes
+``OUT/orbit_pose_eval.json`` (per object and summary) and prints the summary table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from polysense.core.errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class OrbitPoseEvalConfig:
+    dataset: str = "data/eval"
+    checkpoint: str = "model/checkpoints/orbit_pose.safetensors"
+    out: str = "out/orbit_pose_eval"
+    view_counts: tuple[int, ...] = (2, 4, 8)
+    seed: int = 0
+    """``polysense eval``'s view-permutation seed (the same n-view sets)."""
+    threads: int = 2
+
+
+def load_orbit_pose(path: str | Path):
+    """An :class:`OrbitPoseNet` from ``path`` (.safetensors) and its ``.json`` config; InputError naming the file
+    when either is missing or does not fit."""
+    from polysense.model.checkpoint import config_path, read_safetensors
+    from polysense.model.orbit_pose import OrbitPoseConfig, OrbitPoseNet
+
+    path = Path(path)
+    cfg_file = config_path(path)
+    if not cfg_file.is_file():
+        raise InputError(f"{cfg_file}: missing (the orbit-pose config beside {path.name})")
+    try:
+        raw = json.loads(cfg_file.read_text())["orbit_pose_config"]
+        raw = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
+        cfg = OrbitPoseConfig(**raw)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{cfg_file}: not an orbit-pose config ({exc})") from None
+    net = OrbitPoseNet(cfg)
+    try:
+        net.load_state_dict(read_safetensors(path))
+    except RuntimeError as exc:
+        raise InputError(f"{path}: weights do not fit {cfg_file.name} ({str(exc)[:200]})") from None
+    return net.eval()
+
+
+def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
+    from polysense.model.evaluation.evaluate import view_order
+    from polysense.model.evaluation.metrics import camera_errors
+    from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode, world_from_cam_orbit
+    from polysense.model.training.train_orbit_pose import make_batch, pack_root
+
+    torch.set_num_threads(cfg.threads)
+    net = load_orbit_pose(cfg.checkpoint)
+    pack = pack_root(Path(cfg.dataset), net.cfg.image_size)
+    rows = []
+    for rgba, angles, uid in zip(pack["rgba"], pack["angles"], pack["uid"]):
+        order = view_order(str(uid), len(rgba), cfg.seed)
+        for n in cfg.view_counts:
+            if n > len(rgba):
+                continue
+            sel = order[:n]
+            rgb, tgt = make_batch(rgba[None, sel], angles[None, sel], None, n)
+            with torch.no_grad():
+                ang = decode(net(rgb), net.cfg)
+            pred = cam0_from_cam_from_orbit(ang)[0].double().numpy()
+            a = torch.as_tensor(angles[sel], dtype=torch.float64)
+            w = world_from_cam_orbit(a[:, 0], a[:, 1], a[:, 2])
+            gt = (torch.linalg.inv(w[:1]) @ w).numpy()
+            err = camera_errors(pred, gt)
+            const = camera_errors(np.tile(np.eye(4), (n, 1, 1)), gt)
+            d = torch.remainder(ang.azimuth_rad[0, 1:] - tgt[0, 1:, 0] + math.pi, 2 * math.pi) - math.pi
+            rows.append({
+                "uid": str(uid), "views": n, "rra@15": err["rra@15"], "pair_rre_deg_mean": err["pair_rre_deg_mean"],
+                "constant_rra@15": const["rra@15"], "constant_pair_rre_deg_mean": const["pair_rre_deg_mean"],
+                "azimuth_within15": float((d.abs() < math.radians(15)).float().mean()),
+                "elevation_error_deg": math.degrees(float((ang.elevation_rad[0] - tgt[0, :, 1]).abs().mean())),
+                "azimuth_confidence": ang.azimuth_confidence[0, 1:].tolist(),
+                "azimuth_ok": (d.abs() < math.radians(15)).tolist(),
+            })  # fmt: skip
+    summary = {}
+    for n in cfg.view_counts:
+        r = [x for x in rows if x["views"] == n]
+        if not r:
+            continue
+        rra = np.array([x["rra@15"] for x in r])
+        summary[str(n)] = {
+            "objects": len(r),
+            "rra@15": float(rra.mean()),
+            "rra@15_se": float(rra.std(ddof=1) / math.sqrt(len(r))) if len(r) > 1 else 0.0,
+            "pair_rre_deg_mean": float(np.mean([x["pair_rre_deg_mean"] for x in r])),
+            "constant_rra@15": float(np.mean([x["constant_rra@15"] for x in r])),
+            "constant_pair_rre_deg_mean": float(np.mean([x["constant_pair_rre_deg_mean"] for x in r])),
+            "azimuth_within15": float(np.mean([x["azimuth_within15"] for x in r])),
+            "elevation_error_deg": float(np.mean([x["elevation_error_deg"] for x in r])),
+        }
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "orbit_pose_eval.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "summary": summary,
+                                                          "objects": rows}, indent=1))  # fmt: skip
+    print(
+        "| views | objects | RRA@15 | pair rotation error | constant: RRA@15, error | azimuth ±15° | elevation error |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for n, s in summary.items():
+        print(f"| {n} | {s['objects']} | {s['rra@15']:.3f} ± {s['rra@15_se']:.3f} | {s['pair_rre_deg_mean']:.1f}° | "
+              f"{s['constant_rra@15']:.3f}, {s['constant_pair_rre_deg_mean']:.1f}° | {s['azimuth_within15']:.3f} | "
+              f"{s['elevation_error_deg']:.1f}° |")  # fmt: skip
+    return summary
+
+
+def cli_main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    evaluate(
+        tyro.cli(OrbitPoseEvalConfig, args=argv, description="Relative-pose accuracy of an orbit-pose checkpoint.")
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli_main())

@@ -1,0 +1,260 @@
+"""Relative pose of object-centric views as classification over orbit angles (a learned, closed-form-free head).
+
+The generator's cameras (and the captures polysense targets) orbit the object: each looks at the object's
+centre from azimuth ``az``, elevation ``el`` and radius ``r`` with zero roll, world +Z up
+(``core/frames.orbit_eye_world``). The relative pose of view ``i`` to the reference view 0 is then fixed by
+three numbers per view, two of them readable from one image:
+
+* ``el`` and ``r`` per view (:class:`OrbitPoseNet` single-view head): how much of the top is seen, how large
+  the object appears; elevation is classified over bins, the log radius regressed;
+* ``az_i - az_0`` per view pair (pair head): a **local correlation volume** (a cost volume over displacements,
+  as optical-flow networks build) between the features of view ``i`` and those of view 0, and of view 0
+  mirrored left-right (what the far side of a shape looks like), plus both views' features at the same pixels,
+  feeds a small convolutional classifier over azimuth bins. Explicit matching gives a small network the correspondence
+  signal that global attention from scratch did not learn (docs/model_training.md), and a classifier over
+  bins cannot collapse to one mean pose the way a regressed camera token did: an ambiguous pair spreads its
+  probability instead, and that spread is the pose's confidence (:func:`window_confidence`).
+
+Reading order: :class:`OrbitPoseConfig`, :class:`OrbitPoseNet` (encoder, single-view head, pair head),
+:func:`decode` (bins to angles), :func:`cam0_from_cam_from_orbit` (angles to OpenCV ``cam0_from_cam``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from polysense.model.network import background_difference
+
+
+@dataclasses.dataclass(frozen=True)
+class OrbitPoseConfig:
+    """Architecture and angle bins of :class:`OrbitPoseNet` (saved as JSON beside its weights)."""
+
+    image_size: int = 64
+    """Square input side in pixels."""
+    channels: tuple[int, ...] = (32, 64)
+    """Encoder widths at 1/2 and 1/4 resolution (a stride-2 stem; the correlation runs at the last)."""
+    head_channels: int = 128
+    """Width of the single-view and pair convolutional heads."""
+    hidden: int = 256
+    """Width of the heads' MLPs."""
+    azimuth_bins: int = 36
+    """Bins over the relative azimuth's full circle (10 degrees each by default)."""
+    elevation_min_deg: float = -20.0
+    elevation_max_deg: float = 50.0
+    """Range of the elevation bins (the generator samples -10..40 degrees)."""
+    elevation_bins: int = 14
+    correlation_radius: tuple[int, int] = (1, 4)
+    """Vertical and horizontal reach of the local correlation's displacements, in feature pixels (4 image
+    pixels each): an azimuth change moves a surface point sideways, an elevation change a little up or down."""
+    correlation_channels: int = 32
+    """Features are projected (1x1 convolution) to this width and unit-normalized before correlating."""
+    radius_prior: float = 1.85
+    """exp(radius head) multiplies this (the generator's mean camera radius, object units)."""
+
+    def __post_init__(self) -> None:
+        if self.image_size % (1 << (len(self.channels) + 2)):
+            raise ValueError(f"OrbitPoseConfig: image_size {self.image_size} not divisible by the encoder's stride")
+        if self.azimuth_bins < 4 or self.elevation_bins < 2:
+            raise ValueError("OrbitPoseConfig: need at least 4 azimuth and 2 elevation bins")
+
+    @property
+    def azimuth_centres_rad(self) -> Tensor:
+        return torch.arange(self.azimuth_bins, dtype=torch.float32) * (2 * math.pi / self.azimuth_bins)
+
+    @property
+    def elevation_centres_rad(self) -> Tensor:
+        step = (self.elevation_max_deg - self.elevation_min_deg) / self.elevation_bins
+        deg = self.elevation_min_deg + step * (torch.arange(self.elevation_bins, dtype=torch.float32) + 0.5)
+        return torch.deg2rad(deg)
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.GroupNorm(8, cout), nn.GELU())
+
+
+@dataclasses.dataclass
+class OrbitPoseOutput:
+    """Logits of one batch: ``elevation_logits`` [B, V, E], ``log_radius`` [B, V] (log of r / radius_prior),
+    ``azimuth_logits`` [B, V, A] (relative to view 0; row 0 is meaningless and set to zeros)."""
+
+    elevation_logits: Tensor
+    log_radius: Tensor
+    azimuth_logits: Tensor
+
+
+class OrbitPoseNet(nn.Module):
+    """Orbit angles of every view of one object: elevation and radius per view, azimuth relative to view 0."""
+
+    def __init__(self, cfg: OrbitPoseConfig = OrbitPoseConfig()):
+        super().__init__()
+        self.cfg = cfg
+        ch = cfg.channels
+        layers = [_conv(4, ch[0], 2), _conv(ch[0], ch[0])]
+        for a, b in zip(ch[:-1], ch[1:]):
+            layers += [_conv(a, b, 2), _conv(b, b)]
+        self.encoder = nn.Sequential(*layers)
+        s = cfg.image_size >> len(ch)  # feature side (16 at 64 px)
+        self.feature_side = s
+        h, hid = cfg.head_channels, cfg.hidden
+        flat = h * (s // 4) ** 2
+
+        # single view: elevation bins and log radius from the layout of one view's features
+        self.view_head = nn.Sequential(
+            _conv(ch[-1], h, 2), _conv(h, h, 2), nn.Flatten(), nn.Linear(flat, hid), nn.GELU()
+        )
+        self.elevation = nn.Linear(hid, cfg.elevation_bins)
+        self.radius = nn.Linear(hid, 1)
+        nn.init.zeros_(self.radius.weight)
+        nn.init.zeros_(self.radius.bias)
+
+        # view pair: local correlation with view 0 and with view 0 mirrored, plus both views' features
+        ry, rx = cfg.correlation_radius
+        corr = 2 * (2 * ry + 1) * (2 * rx + 1)
+        self.correlation_proj = nn.Conv2d(ch[-1], cfg.correlation_channels, 1)
+        self.pair_head = nn.Sequential(
+            nn.Conv2d(corr + 2 * ch[-1], h, 1), nn.GELU(), _conv(h, h, 2), _conv(h, h, 2), nn.Flatten(),
+            nn.Linear(flat, hid), nn.GELU(),
+        )  # fmt: skip
+        self.azimuth = nn.Sequential(nn.Linear(3 * hid, hid), nn.GELU(), nn.Linear(hid, cfg.azimuth_bins))
+
+    def encode(self, rgb: Tensor) -> Tensor:
+        """[N, 3, S, S] in [0, 1] -> features [N, C, S/4, S/4] (with the background-difference cue)."""
+        x = torch.cat([rgb, background_difference(rgb)], 1)
+        return self.encoder(x)
+
+    def forward(self, rgb: Tensor) -> OrbitPoseOutput:
+        """rgb [B, V, 3, S, S] in [0, 1]; view 0 is the reference."""
+        b, v = rgb.shape[:2]
+        feats = self.encode(torch.cat([rgb.flatten(0, 1), rgb[:, 0].flip(-1)], 0))
+        f = feats[: b * v].unflatten(0, (b, v))  # [B, V, C, s, s]
+        g = self.view_head(f.flatten(0, 1))  # [B*V, hid]
+        elevation_logits = self.elevation(g).view(b, v, -1)
+        log_radius = self.radius(g).view(b, v)
+        g = g.view(b, v, -1)
+        if v == 1:
+            return OrbitPoseOutput(elevation_logits, log_radius, rgb.new_zeros(b, 1, self.cfg.azimuth_bins))
+
+        unit = F.normalize(self.correlation_proj(feats), dim=1)
+        u = unit[: b * v].unflatten(0, (b, v))
+        u_others = u[:, 1:].flatten(0, 1)  # [B*(V-1), c, s, s]
+        u_ref = u[:, :1].expand(-1, v - 1, -1, -1, -1).flatten(0, 1)
+        u_ref_m = unit[b * v :, None].expand(-1, v - 1, -1, -1, -1).flatten(0, 1)
+        r = self.cfg.correlation_radius
+        corr = torch.cat([local_correlation(u_others, u_ref, r), local_correlation(u_others, u_ref_m, r)], 1)
+        others = f[:, 1:].flatten(0, 1)  # [B*(V-1), C, s, s]
+        ref = f[:, :1].expand(-1, v - 1, -1, -1, -1).flatten(0, 1)
+        pair_in = torch.cat([corr, others, ref], 1)  # [B*(V-1), 2 * displacements + 2C, s, s]
+        p = self.pair_head(pair_in).view(b, v - 1, -1)
+        pair = torch.cat([p, g[:, :1].expand(-1, v - 1, -1), g[:, 1:]], -1)
+        az = self.azimuth(pair)  # [B, V-1, A]
+        azimuth_logits = torch.cat([az.new_zeros(b, 1, az.shape[-1]), az], 1)
+        return OrbitPoseOutput(elevation_logits, log_radius, azimuth_logits)
+
+
+def local_correlation(a: Tensor, b: Tensor, radius: tuple[int, int]) -> Tensor:
+    """[N, (2ry+1)(2rx+1), H, W]: at every pixel of ``a``, the dot product of its feature with ``b``'s feature at
+    each displacement (dy, dx), |dy| <= ry, |dx| <= rx (zero beyond the border); a, b [N, C, H, W]."""
+    ry, rx = radius
+    h, w = a.shape[-2:]
+    bp = F.pad(b, (rx, rx, ry, ry))
+    shifts = [(dy, dx) for dy in range(2 * ry + 1) for dx in range(2 * rx + 1)]
+    return torch.stack([(a * bp[..., dy : dy + h, dx : dx + w]).sum(1) for dy, dx in shifts], 1)
+
+
+# --- bins <-> angles ----------------------------------------------------------------------------------
+
+
+def circular_soft_labels(angle_rad: Tensor, centres_rad: Tensor, sigma_rad: float) -> Tensor:
+    """[..., A] Gaussian soft labels of angles over circular bins (wrapped differences), rows summing to 1."""
+    d = torch.remainder(angle_rad[..., None] - centres_rad + math.pi, 2 * math.pi) - math.pi
+    w = torch.exp(-0.5 * (d / sigma_rad) ** 2)
+    return w / w.sum(-1, keepdim=True)
+
+
+def linear_soft_labels(value: Tensor, centres: Tensor, sigma: float) -> Tensor:
+    """[..., E] Gaussian soft labels over ordered bins (values beyond the ends fall on the end bins)."""
+    w = torch.exp(-0.5 * ((value[..., None] - centres) / sigma) ** 2) + 1e-12
+    return w / w.sum(-1, keepdim=True)
+
+
+def circular_mode(prob: Tensor, centres_rad: Tensor, half_window: int = 1) -> Tensor:
+    """The angle [...] of the most probable bin, refined by the circular mean of it and its neighbours."""
+    a = prob.shape[-1]
+    top = prob.argmax(-1)
+    offs = torch.arange(-half_window, half_window + 1, device=prob.device)
+    idx = torch.remainder(top[..., None] + offs, a)
+    w = prob.gather(-1, idx)
+    ang = centres_rad.to(prob.device)[idx]
+    return torch.atan2((w * ang.sin()).sum(-1), (w * ang.cos()).sum(-1))
+
+
+def window_confidence(prob: Tensor, half_window: int = 1) -> Tensor:
+    """Probability mass [...] within ``half_window`` bins of the most probable bin (circular)."""
+    a = prob.shape[-1]
+    top = prob.argmax(-1)
+    offs = torch.arange(-half_window, half_window + 1, device=prob.device)
+    return prob.gather(-1, torch.remainder(top[..., None] + offs, a)).sum(-1)
+
+
+@dataclasses.dataclass
+class OrbitAngles:
+    """Decoded angles [B, V]: azimuth relative to view 0 (rad, view 0 = 0), elevation (rad), radius (object
+    units), and the azimuth's confidence (mass within one bin of its mode; 1 for view 0)."""
+
+    azimuth_rad: Tensor
+    elevation_rad: Tensor
+    radius: Tensor
+    azimuth_confidence: Tensor
+
+
+def decode(out: OrbitPoseOutput, cfg: OrbitPoseConfig) -> OrbitAngles:
+    """Logits -> angles: the refined mode of each distribution, the radius from its regression."""
+    el_prob = out.elevation_logits.softmax(-1)
+    el_c = cfg.elevation_centres_rad.to(el_prob.device)
+    top = el_prob.argmax(-1, keepdim=True)
+    idx = torch.cat([(top - 1).clamp(min=0), top, (top + 1).clamp(max=cfg.elevation_bins - 1)], -1)
+    w = el_prob.gather(-1, idx)
+    elevation = (w * el_c[idx]).sum(-1) / w.sum(-1)
+    az_prob = out.azimuth_logits.softmax(-1)
+    azimuth = circular_mode(az_prob, cfg.azimuth_centres_rad)
+    conf = window_confidence(az_prob)
+    azimuth[:, 0] = 0.0
+    conf[:, 0] = 1.0
+    return OrbitAngles(azimuth, elevation, cfg.radius_prior * out.log_radius.exp(), conf)
+
+
+# --- angles -> cameras --------------------------------------------------------------------------------
+
+
+def world_from_cam_orbit(azimuth_rad: Tensor, elevation_rad: Tensor, radius: Tensor) -> Tensor:
+    """OpenCV ``world_from_cam`` [..., 4, 4] of zero-roll cameras looking at the origin from orbit angles
+    (torch twin of ``core.frames.look_at_world_from_cam_cv(orbit_eye_world(r, el, az), 0)``)."""
+    ce, se = elevation_rad.cos(), elevation_rad.sin()
+    ca, sa = azimuth_rad.cos(), azimuth_rad.sin()
+    eye = radius[..., None] * torch.stack([ce * ca, ce * sa, se], -1)
+    z = -torch.stack([ce * ca, ce * sa, se], -1)  # forward, towards the origin
+    x = torch.stack([-sa, ca, torch.zeros_like(sa)], -1)  # right = forward x up(+Z), normalized
+    y = torch.cross(z, x, dim=-1)  # down
+    out = torch.zeros(*azimuth_rad.shape, 4, 4, dtype=azimuth_rad.dtype, device=azimuth_rad.device)
+    out[..., :3, 0], out[..., :3, 1], out[..., :3, 2], out[..., :3, 3] = x, y, z, eye
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def cam0_from_cam_from_orbit(angles: OrbitAngles) -> Tensor:
+    """[B, V, 4, 4] ``cam0_from_cam`` of every view from decoded orbit angles (view 0 the identity)."""
+    w = world_from_cam_orbit(angles.azimuth_rad, angles.elevation_rad, angles.radius)  # [B, V, 4, 4]
+    return torch.linalg.inv(w[:, :1]) @ w
+
+
+def orbit_angles_from_world_from_cam(world_from_cam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(azimuth, elevation, radius) [...] of look-at cameras' centres (the training targets)."""
+    eye = world_from_cam[..., :3, 3]
+    r = eye.norm(dim=-1)
+    return torch.atan2(eye[..., 1], eye[..., 0]), torch.asin((eye[..., 2] / r.clamp(min=1e-9)).clamp(-1, 1)), r

@@ -1,0 +1,225 @@
+"""The orbit-pose network (model/orbit_pose.py) and its training (model/training/train_orbit_pose.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from polysense.core import frames
+from polysense.model.orbit_pose import (
+    OrbitAngles,
+    OrbitPoseConfig,
+    OrbitPoseNet,
+    cam0_from_cam_from_orbit,
+    circular_mode,
+    circular_soft_labels,
+    orbit_angles_from_world_from_cam,
+    window_confidence,
+    world_from_cam_orbit,
+)
+from polysense.model.training import train_orbit_pose as top
+from tests.model.fake_dataset import write_fake_dataset
+
+
+def test_world_from_cam_orbit_matches_the_look_at_reference():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        az, el, r = rng.uniform(-math.pi, math.pi), rng.uniform(-0.3, 0.8), rng.uniform(1.5, 2.2)
+        ref = frames.look_at_world_from_cam_cv(frames.orbit_eye_world(r, el, az), np.zeros(3))
+        got = world_from_cam_orbit(*(torch.tensor(x, dtype=torch.float64) for x in (az, el, r))).numpy()
+        np.testing.assert_allclose(got, ref, atol=1e-12)
+        back = orbit_angles_from_world_from_cam(torch.as_tensor(ref))
+        np.testing.assert_allclose([float(b) for b in back], [az, el, r], atol=1e-9)
+
+
+def test_relative_cameras_do_not_depend_on_the_world_azimuth():
+    """cam0_from_cam from (azimuth relative to view 0, elevation, radius) equals inv(W0) @ Wi of the absolute
+    cameras, whatever the world's azimuth origin."""
+    rng = np.random.default_rng(1)
+    az = torch.tensor(rng.uniform(-math.pi, math.pi, (1, 5)))
+    el = torch.tensor(rng.uniform(-0.2, 0.7, (1, 5)))
+    r = torch.tensor(rng.uniform(1.5, 2.2, (1, 5)))
+    w = world_from_cam_orbit(az, el, r)
+    truth = torch.linalg.inv(w[:, :1]) @ w
+    rel = torch.remainder(az - az[:, :1], 2 * math.pi)
+    got = cam0_from_cam_from_orbit(OrbitAngles(rel, el, r, torch.ones_like(r)))
+    torch.testing.assert_close(got, truth, atol=1e-10, rtol=0)
+
+
+def test_soft_labels_decode_back_to_their_angle():
+    cfg = OrbitPoseConfig()
+    angles = torch.tensor([0.0, 0.3, 3.0, 6.1, 2 * math.pi - 0.05])
+    prob = circular_soft_labels(angles, cfg.azimuth_centres_rad, math.radians(10))
+    torch.testing.assert_close(prob.sum(-1), torch.ones(5))
+    got = torch.remainder(circular_mode(prob, cfg.azimuth_centres_rad), 2 * math.pi)
+    err = torch.remainder(got - angles + math.pi, 2 * math.pi) - math.pi
+    assert err.abs().max() < math.radians(2)
+    assert (window_confidence(prob) > 0.7).all()
+    flat = torch.full((1, cfg.azimuth_bins), 1.0 / cfg.azimuth_bins)
+    assert float(window_confidence(flat)) == pytest.approx(3 / cfg.azimuth_bins)
+
+
+def test_local_correlation_matches_a_per_pixel_reference():
+    from polysense.model.orbit_pose import local_correlation
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(2, 3, 5, 6, generator=g), torch.randn(2, 3, 5, 6, generator=g)
+    got = local_correlation(a, b, (1, 2))
+    shifts = [(dy, dx) for dy in range(-1, 2) for dx in range(-2, 3)]
+    want = torch.zeros_like(got)
+    for n in range(2):
+        for y in range(5):
+            for x in range(6):
+                for k, (dy, dx) in enumerate(shifts):
+                    if 0 <= y + dy < 5 and 0 <= x + dx < 6:
+                        want[n, k, y, x] = (a[n, :, y, x] * b[n, :, y + dy, x + dx]).sum()
+    torch.testing.assert_close(got, want)
+
+
+def test_pair_head_is_equivariant_to_the_order_of_the_other_views():
+    torch.manual_seed(0)
+    net = OrbitPoseNet().eval()
+    rgb = torch.rand(2, 4, 3, 64, 64)
+    perm = torch.tensor([0, 3, 1, 2])
+    with torch.no_grad():
+        a, b = net(rgb), net(rgb[:, perm])
+        one = net(rgb[:, :1])
+    torch.testing.assert_close(b.azimuth_logits, a.azimuth_logits[:, perm], atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.elevation_logits, a.elevation_logits[:, perm], atol=1e-5, rtol=0)
+    torch.testing.assert_close(one.elevation_logits, a.elevation_logits[:, :1], atol=1e-5, rtol=0)
+    assert one.azimuth_logits.shape == (2, 1, net.cfg.azimuth_bins)
+
+
+def test_mirrored_batches_negate_the_relative_azimuth():
+    rng = np.random.default_rng(3)
+    rgba = rng.integers(0, 255, (6, 4, 64, 64, 4), dtype=np.uint8)
+    angles = np.stack([rng.uniform(-3, 3, (6, 4)), rng.uniform(0, 0.5, (6, 4)), rng.uniform(1.5, 2, (6, 4))], -1)
+    plain, t_plain = top.make_batch(rgba, angles.astype(np.float32), None, 4)
+
+    class FixedRng:  # the same order as `plain`, every object mirrored, a grey background
+        def permutation(self, n):
+            return np.arange(n)
+
+        def uniform(self, lo=0.0, hi=1.0, size=None):
+            return np.full(size, 0.5) if isinstance(size, tuple) else np.zeros(size)  # background, mirror draw
+
+    mirrored, t_mirror = top.make_batch(rgba, angles.astype(np.float32), FixedRng(), 4)
+    torch.testing.assert_close(mirrored, plain.flip(-1))
+    d = torch.remainder(t_mirror[..., 0] + t_plain[..., 0] + math.pi, 2 * math.pi) - math.pi
+    assert d.abs().max() < 1e-5
+    torch.testing.assert_close(t_mirror[..., 1:], t_plain[..., 1:])
+
+
+def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
+    """Packing reads the generator's on-disk format (targets equal the cameras' angles); a short run lowers
+    its loss, writes weights + optimizer state, and a restart with more steps resumes from them."""
+    root = tmp_path / "ds"
+    write_fake_dataset(root, views=4, size=32, splits=("train", "train", "val"))
+    pack = top.pack_root(root, 64)
+    assert pack["rgba"].shape == (3, 4, 64, 64, 4) and pack["rgba"].dtype == np.uint8
+    from polysense.core import dataset_format
+
+    first = sorted(p for p in root.iterdir() if (p / "cameras.json").is_file())[0]
+    cams, _ = dataset_format.read_cameras(first)
+    want = orbit_angles_from_world_from_cam(torch.as_tensor(np.asarray(cams[2].world_from_cam)))
+    np.testing.assert_allclose(pack["angles"][0, 2], [float(x) for x in want], atol=1e-6)
+
+    small = OrbitPoseConfig(channels=(8, 16), head_channels=16, hidden=32)
+    cfg = top.OrbitPoseTrainConfig(
+        data_roots=(str(root),), run_dir=str(tmp_path / "run"), steps=30, batch=2, views=4, lr=3e-3, warmup=1,
+        val_every=30, ckpt_every=15, val_objects=3, threads=1, model=small,
+    )  # fmt: skip
+    assert pack["val"].sum() == 1  # the fixture's one "val" object
+    summary = top.train(cfg)
+    assert (tmp_path / "run" / "pack_ds_3_64.npz").is_file()  # the packed cache the restart reads
+    curve = json.loads((tmp_path / "run" / "curve.json").read_text())
+    assert [row["step"] for row in curve] == [15, 30]
+    assert curve[-1]["azimuth"] + curve[-1]["elevation"] < curve[0]["azimuth"] + curve[0]["elevation"]
+    assert "val_rra15" in summary and 0.0 <= summary["val_rra15"] <= 1.0
+    resumed = top.train(dataclasses.replace(cfg, steps=45))
+    assert resumed["step"] == 45
+    from polysense.model.evaluation import orbit_pose_eval
+
+    ev = orbit_pose_eval.evaluate(
+        orbit_pose_eval.OrbitPoseEvalConfig(
+            dataset=str(root), checkpoint=str(tmp_path / "run" / "orbit_pose.safetensors"),
+            out=str(tmp_path / "ev"), view_counts=(2, 4), threads=1,
+        )
+    )  # fmt: skip
+    assert set(ev) == {"2", "4"} and ev["4"]["objects"] == 3
+    # the constant answer's pairs are the ground truth's own rotations: all views at one pose is 0 degrees off
+    # only where two views share a pose, which the fixture's sampled cameras never do
+    assert ev["4"]["constant_rra@15"] < 1.0 and 0.0 <= ev["4"]["rra@15"] <= 1.0
+
+
+def test_orbit_pose_checkpoints_that_do_not_fit_are_clear_errors(tmp_path):
+    from polysense.core.errors import InputError
+    from polysense.model.evaluation.orbit_pose_eval import load_orbit_pose
+
+    bad = tmp_path / "w.safetensors"
+    bad.write_bytes(b"\x80\x04not a safetensors file")
+    with pytest.raises(InputError, match="w.json"):
+        load_orbit_pose(bad)
+    bad.with_suffix(".json").write_text('{"orbit_pose_config": {"channels": [8, 16]}}')
+    with pytest.raises(InputError, match="w.safetensors"):
+        load_orbit_pose(bad)
+    bad.with_suffix(".json").write_text('{"model_config": {}}')
+    with pytest.raises(InputError, match="not an orbit-pose config"):
+        load_orbit_pose(bad)
+
+
+@pytest.fixture(scope="module")
+def recon_setup(tmp_path_factory):
+    from polysense.model import checkpoint as ckpt
+    from polysense.model.network import ReconNet
+    from polysense.model.training.train import preset
+
+    root = write_fake_dataset(tmp_path_factory.mktemp("fake"), families=("box",), views=3, size=48)
+    d = tmp_path_factory.mktemp("ck")
+    torch.manual_seed(0)
+    recon = ckpt.save_model(d / "tiny.safetensors", ReconNet(preset("tiny").model))
+    pose = OrbitPoseNet(OrbitPoseConfig(channels=(8, 16), head_channels=16, hidden=32))
+    top._save(pose, d / "orbit.safetensors", {})
+    images = [str(root / "fake-box-000" / "rgb" / f"{i:04d}.png") for i in range(3)]
+    return recon, d / "orbit.safetensors", images
+
+
+def test_pose_free_cameras_come_from_the_orbit_pose_network(recon_setup):
+    from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode
+    from polysense.model.reconstruction.config import ReconstructConfig
+    from polysense.model.reconstruction.reconstruct import Reconstructor
+
+    recon, orbit, images = recon_setup
+    cfg = ReconstructConfig(checkpoint=recon, orbit_pose=orbit, reference="first")
+    rec = Reconstructor(cfg)
+    res = rec.reconstruct(images)
+    assert [a["method"] for a in rec.alignment_info] == ["reference", "not placed", "not placed"]
+    x = torch.from_numpy(np.stack([v.image for v in rec.views])).permute(0, 3, 1, 2)[None].float()
+    x = torch.nn.functional.interpolate(x[0], size=(64, 64), mode="bilinear", antialias=True).clamp(0, 1)[None]
+    with torch.no_grad():
+        want = cam0_from_cam_from_orbit(decode(rec.orbit_pose(x), rec.orbit_pose.cfg))[0].double().numpy()
+    np.testing.assert_allclose(res.cam0_from_cam, want, atol=1e-5)
+    assert set(res.gaussians.view_index.unique().tolist()) <= {-1, 0}  # only the reference view is placed
+
+    placed = Reconstructor(dataclasses.replace(cfg, pose_free_views="orbit")).reconstruct(images)
+    assert {1, 2} & set(placed.gaussians.view_index.unique().tolist())  # other views now add Gaussians
+    assert placed.view_trusted.all()
+    none = Reconstructor(dataclasses.replace(cfg, pose_free_views="orbit", orbit_min_confidence=1.0))
+    assert none.reconstruct(images).view_trusted.tolist() == [True, False, False]
+
+
+def test_orbit_placement_without_an_orbit_pose_network_is_a_clear_error(recon_setup, monkeypatch):
+    from polysense.model import checkpoint as ckpt
+    from polysense.model.reconstruction.config import ReconstructConfig
+    from polysense.model.reconstruction.reconstruct import Reconstructor
+
+    recon, _, _ = recon_setup
+    monkeypatch.setattr(ckpt, "ORBIT_POSE_CHECKPOINT", recon.with_name("absent.safetensors"))
+    with pytest.raises(ValueError, match="orbit-pose network"):
+        Reconstructor(ReconstructConfig(checkpoint=recon, pose_free_views="orbit"))
+    assert Reconstructor(ReconstructConfig(checkpoint=recon)).orbit_pose is None
