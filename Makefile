@@ -67,8 +67,9 @@ bench: setup
 # The shipped checkpoint's whole recipe (docs/model_training.md), 2 CPU cores, each step resumable:
 # 1. release 0.2's weights: 450 objects (~6 min), the `cpu` preset (9,000 steps, ~70 min);
 # 2. the same 450 objects rendered at 128² (~40 min) and 4,028 new ones at 64² (seed 100, ~62 min);
-# 3. the `cpu_shared` preset fine-tuned from step 1 on both (3,000 steps, 2-6 views, ~45 min).
-# The training curves in docs/training/ and docs/training/shared/ are the runs' own files, copied.
+# 3. the `cpu_shared` preset fine-tuned from step 1 on both (3,000 steps, 2-6 views, ~45 min);
+# 4. the orbit-pose network (pose-free cameras) on 5,000 objects of data/train5k + data/train128 (7,000 steps, ~71 min).
+# The training curves in docs/training/ are the runs' own files, copied.
 TRAIN_GEN := --views 8 --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
   --points.uniform-count 0 --no-write-glb
 checkpoint: setup
@@ -82,6 +83,11 @@ checkpoint: setup
 	  --init-from runs/cpu/model.safetensors --export model/checkpoints/polysense_small.safetensors
 	mkdir -p docs/training/shared && cp runs/shared/curve.csv runs/shared/curve.png runs/shared/train_config.json \
 	  runs/shared/summary.json docs/training/shared/
+	$(PY) -m polysense.cli generate --out data/train5k --count 5000 --resolution 64 --seed 100 \
+	  --geometry-backend pyrender $(TRAIN_GEN)
+	$(PY) -m polysense.cli train-pose --data-roots data/train5k data/train128 --run-dir runs/orbit_pose \
+	  --export model/checkpoints/orbit_pose.safetensors
+	mkdir -p docs/training/orbit_pose && cp runs/orbit_pose/curve.json docs/training/orbit_pose/
 
 # The held-out check of this release (docs/eval_test3/PROTOCOL.md, committed before the split existed): data/test3
 # (27 objects, seed 43), every method of polysense compare, then polysense eval pose-free and with ground-truth

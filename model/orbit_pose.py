@@ -142,19 +142,59 @@ class OrbitPoseNet(nn.Module):
 
         unit = F.normalize(self.correlation_proj(feats), dim=1)
         u = unit[: b * v].unflatten(0, (b, v))
-        u_others = u[:, 1:].flatten(0, 1)  # [B*(V-1), c, s, s]
-        u_ref = u[:, :1].expand(-1, v - 1, -1, -1, -1).flatten(0, 1)
-        u_ref_m = unit[b * v :, None].expand(-1, v - 1, -1, -1, -1).flatten(0, 1)
-        r = self.cfg.correlation_radius
-        corr = torch.cat([local_correlation(u_others, u_ref, r), local_correlation(u_others, u_ref_m, r)], 1)
-        others = f[:, 1:].flatten(0, 1)  # [B*(V-1), C, s, s]
-        ref = f[:, :1].expand(-1, v - 1, -1, -1, -1).flatten(0, 1)
-        pair_in = torch.cat([corr, others, ref], 1)  # [B*(V-1), 2 * displacements + 2C, s, s]
-        p = self.pair_head(pair_in).view(b, v - 1, -1)
-        pair = torch.cat([p, g[:, :1].expand(-1, v - 1, -1), g[:, 1:]], -1)
-        az = self.azimuth(pair)  # [B, V-1, A]
+        u_ref_m = unit[b * v :]  # [B, c, s, s]: view 0 mirrored
+
+        def refs(x: Tensor) -> Tensor:  # the reference's [B, ...] for each of the V-1 other views
+            return x[:, None].expand(-1, v - 1, *x.shape[1:]).flatten(0, 1)
+
+        az = self.pair_logits(
+            refs(f[:, 0]), refs(u[:, 0]), refs(u_ref_m), refs(g[:, 0]),
+            f[:, 1:].flatten(0, 1), u[:, 1:].flatten(0, 1), g[:, 1:].flatten(0, 1),
+        ).view(b, v - 1, -1)  # fmt: skip
         azimuth_logits = torch.cat([az.new_zeros(b, 1, az.shape[-1]), az], 1)
         return OrbitPoseOutput(elevation_logits, log_radius, azimuth_logits)
+
+    def pair_logits(
+        self, f_ref: Tensor, u_ref: Tensor, u_ref_m: Tensor, g_ref: Tensor, f: Tensor, u: Tensor, g: Tensor
+    ) -> Tensor:
+        """Azimuth logits [N, A] of N views (features f, correlation features u, view-head vectors g) relative
+        to N reference views (the same, and u_ref_m of the reference mirrored)."""
+        r = self.cfg.correlation_radius
+        corr = torch.cat([local_correlation(u, u_ref, r), local_correlation(u, u_ref_m, r)], 1)
+        p = self.pair_head(torch.cat([corr, f, f_ref], 1))  # input: 2 x displacements + 2C channels
+        return self.azimuth(torch.cat([p, g_ref, g], -1))
+
+    def all_pair_logits(self, rgb: Tensor, mirror_average: bool = True) -> OrbitPoseOutput:
+        """One object's views rgb [1, V, 3, S, S]: as :meth:`forward`, but ``azimuth_logits`` [V, V, A] holds the
+        azimuth of view j relative to view i at [i, j] for every ordered pair (the diagonal is zeros).
+
+        ``mirror_average``: also read the whole set mirrored left-right (every azimuth difference negates; the
+        encoder has those features already, for the mirror correlation) and average the two readings' log
+        probabilities (azimuth, elevation) and log radii."""
+        v = rgb.shape[1]
+        x = rgb[0]
+        feats = self.encode(torch.cat([x, x.flip(-1)], 0))
+        unit = F.normalize(self.correlation_proj(feats), dim=1)
+        g_all = self.view_head(feats)
+        i, j = torch.meshgrid(torch.arange(v), torch.arange(v), indexing="ij")
+        off = (i != j).flatten()
+        i, j = i.flatten()[off], j.flatten()[off]
+
+        def read(f: Tensor, u: Tensor, u_m: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            logits = torch.zeros(v * v, self.cfg.azimuth_bins, dtype=feats.dtype, device=feats.device)
+            if v > 1:
+                logits[off] = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j])
+            return self.elevation(g), self.radius(g).view(v), logits.view(v, v, -1)
+
+        el, rad, az = read(feats[:v], unit[:v], unit[v:], g_all[:v])
+        if mirror_average:
+            el_m, rad_m, az_m = read(feats[v:], unit[v:], unit[:v], g_all[v:])
+            rev = torch.remainder(-torch.arange(self.cfg.azimuth_bins, device=az.device), self.cfg.azimuth_bins)
+            el = 0.5 * (el.log_softmax(-1) + el_m.log_softmax(-1))
+            az = 0.5 * (az.log_softmax(-1) + az_m.log_softmax(-1)[..., rev])
+            az = az * (~torch.eye(v, dtype=torch.bool, device=az.device))[..., None]  # the diagonal stays zeros
+            rad = 0.5 * (rad + rad_m)
+        return OrbitPoseOutput(el[None], rad[None], az)
 
 
 def local_correlation(a: Tensor, b: Tensor, radius: tuple[int, int]) -> Tensor:
@@ -227,6 +267,86 @@ def decode(out: OrbitPoseOutput, cfg: OrbitPoseConfig) -> OrbitAngles:
     azimuth[:, 0] = 0.0
     conf[:, 0] = 1.0
     return OrbitAngles(azimuth, elevation, cfg.radius_prior * out.log_radius.exp(), conf)
+
+
+# --- synchronizing every pair's reading ----------------------------------------------------------------
+
+
+def _view_scores(logp: Tensor, a: Tensor, k: int) -> Tensor:
+    """[A] summed log-probabilities of every bin for view k's azimuth, the others held at ``a``."""
+    v, _, n = logp.shape
+    b = torch.arange(n, device=logp.device)
+    score = torch.zeros(n, dtype=logp.dtype, device=logp.device)
+    for i in range(v):
+        if i != k:
+            score = score + logp[i, k, torch.remainder(b - a[i], n)] + logp[k, i, torch.remainder(a[i] - b, n)]
+    return score
+
+
+def _total(logp: Tensor, a: Tensor) -> Tensor:
+    v, _, n = logp.shape
+    i, j = torch.meshgrid(torch.arange(v), torch.arange(v), indexing="ij")
+    off = i != j
+    return logp[i[off], j[off], torch.remainder(a[j[off]] - a[i[off]], n)].sum()
+
+
+def synchronize(logp: Tensor, sweeps: int = 10) -> tuple[Tensor, Tensor]:
+    """Azimuth bins [V] (view 0 at bin 0) that maximize the summed pair log-probabilities ``logp`` [V, V, A]
+    (``logp[i, j, k]``: view j is k bins from view i), and each view's conditional distribution [V, A] over its
+    bin given the others (view 0: a one-hot). Coordinate ascent from every view's own direct readings (V
+    starts); :func:`synchronize_exhaustive` is the exact twin for few views."""
+    v, _, n = logp.shape
+    best, best_score = torch.zeros(v, dtype=torch.long), None
+    for r in range(v):
+        a = torch.remainder(logp[r].argmax(-1), n)
+        a[r] = 0
+        a = torch.remainder(a - a[0], n)
+        for _ in range(sweeps):
+            changed = False
+            for k in range(1, v):
+                new = int(_view_scores(logp, a, k).argmax())
+                changed |= new != int(a[k])
+                a[k] = new
+            if not changed:
+                break
+        score = _total(logp, a)
+        if best_score is None or score > best_score:
+            best, best_score = a.clone(), score
+    cond = torch.stack([_view_scores(logp, best, k).softmax(-1) for k in range(v)])
+    cond[0] = F.one_hot(torch.tensor(0), n).to(cond)
+    return best, cond
+
+
+def synchronize_exhaustive(logp: Tensor) -> Tensor:
+    """Slow twin of :func:`synchronize`'s bins: every assignment of V-1 azimuth bins scored (A^(V-1) of them)."""
+    import itertools
+
+    v, _, n = logp.shape
+    best, best_score = None, None
+    for rest in itertools.product(range(n), repeat=v - 1):
+        a = torch.tensor((0, *rest))
+        score = _total(logp, a)
+        if best_score is None or score > best_score:
+            best, best_score = a, score
+    return best
+
+
+def decode_synchronized(out: OrbitPoseOutput, cfg: OrbitPoseConfig) -> OrbitAngles:
+    """Angles of one object from :meth:`OrbitPoseNet.all_pair_logits`: azimuths from :func:`synchronize` (bin
+    centres refined by the conditional distribution's circular mean around the bin), elevation and radius as
+    :func:`decode` reads them; the confidence is the conditional mass within one bin of the chosen one."""
+    v = out.log_radius.shape[1]
+    single = decode(
+        OrbitPoseOutput(out.elevation_logits, out.log_radius, out.elevation_logits.new_zeros(1, v, cfg.azimuth_bins)),
+        cfg,
+    )
+    if v == 1:
+        return single
+    _, cond = synchronize(out.azimuth_logits.log_softmax(-1))
+    azimuth = circular_mode(cond, cfg.azimuth_centres_rad)
+    conf = window_confidence(cond)
+    azimuth[0], conf[0] = 0.0, 1.0
+    return OrbitAngles(azimuth[None], single.elevation_rad, single.radius, conf[None])
 
 
 # --- angles -> cameras --------------------------------------------------------------------------------

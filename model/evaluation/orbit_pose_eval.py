@@ -1,11 +1,13 @@
 """``polysense eval-pose``: relative-pose accuracy of an orbit-pose checkpoint on a dataset folder.
 
 Each object is read with the same view permutation as ``polysense eval`` (``evaluate.view_order``), its first
-n views composited over the fixed grey and given to :class:`polysense.model.orbit_pose.OrbitPoseNet`; the
-decoded cameras are scored against the ground truth by ``metrics.camera_errors`` (RRA@15 over all view pairs,
-mean pair rotation error), beside the azimuth within 15 deg of view 0, the elevation error and a constant
-baseline (every view at view 0's pose, the collapsed camera head's answer) on the same pairs. Writes
-``OUT/orbit_pose_eval.json`` (per object and summary) and prints the summary table.
+n views composited over the fixed grey and given to :class:`polysense.model.orbit_pose.OrbitPoseNet`. The
+cameras decoded from every ordered pair's reading, synchronized (``orbit_pose.synchronize``: what ``polysense
+reconstruct`` uses), are scored against the ground truth by ``metrics.camera_errors`` (RRA@15 over all view
+pairs, mean pair rotation error). Beside them: the same from view 0's readings alone (``orbit_pose.decode``),
+the azimuth within 15 deg of view 0, the elevation error, and a constant baseline (every view at view 0's
+pose, the collapsed camera head's answer) on the same pairs. Writes ``OUT/orbit_pose_eval.json`` (per object
+and summary) and ``OUT/orbit_pose_eval.md`` (the summary table, also printed).
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from polysense.core.errors import InputError
 @dataclasses.dataclass(frozen=True)
 class OrbitPoseEvalConfig:
     dataset: str = "data/eval"
-    checkpoint: str = "model/checkpoints/orbit_pose.safetensors"
+    checkpoint: str = ""
+    """Orbit-pose weights; empty: the shipped ``model/checkpoints/orbit_pose.safetensors``."""
     out: str = "out/orbit_pose_eval"
     view_counts: tuple[int, ...] = (2, 4, 8)
     seed: int = 0
@@ -59,11 +62,13 @@ def load_orbit_pose(path: str | Path):
 def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
     from polysense.model.evaluation.evaluate import view_order
     from polysense.model.evaluation.metrics import camera_errors
-    from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode, world_from_cam_orbit
+    from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode, decode_synchronized, world_from_cam_orbit
     from polysense.model.training.train_orbit_pose import make_batch, pack_root
 
     torch.set_num_threads(cfg.threads)
-    net = load_orbit_pose(cfg.checkpoint)
+    from polysense.model.checkpoint import ORBIT_POSE_CHECKPOINT
+
+    net = load_orbit_pose(cfg.checkpoint or ORBIT_POSE_CHECKPOINT)
     pack = pack_root(Path(cfg.dataset), net.cfg.image_size)
     rows = []
     for rgba, angles, uid in zip(pack["rgba"], pack["angles"], pack["uid"]):
@@ -74,16 +79,19 @@ def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
             sel = order[:n]
             rgb, tgt = make_batch(rgba[None, sel], angles[None, sel], None, n)
             with torch.no_grad():
-                ang = decode(net(rgb), net.cfg)
+                direct = decode(net(rgb), net.cfg)
+                ang = decode_synchronized(net.all_pair_logits(rgb), net.cfg)
             pred = cam0_from_cam_from_orbit(ang)[0].double().numpy()
             a = torch.as_tensor(angles[sel], dtype=torch.float64)
             w = world_from_cam_orbit(a[:, 0], a[:, 1], a[:, 2])
             gt = (torch.linalg.inv(w[:1]) @ w).numpy()
             err = camera_errors(pred, gt)
+            err_direct = camera_errors(cam0_from_cam_from_orbit(direct)[0].double().numpy(), gt)
             const = camera_errors(np.tile(np.eye(4), (n, 1, 1)), gt)
             d = torch.remainder(ang.azimuth_rad[0, 1:] - tgt[0, 1:, 0] + math.pi, 2 * math.pi) - math.pi
             rows.append({
                 "uid": str(uid), "views": n, "rra@15": err["rra@15"], "pair_rre_deg_mean": err["pair_rre_deg_mean"],
+                "direct_rra@15": err_direct["rra@15"],
                 "constant_rra@15": const["rra@15"], "constant_pair_rre_deg_mean": const["pair_rre_deg_mean"],
                 "azimuth_within15": float((d.abs() < math.radians(15)).float().mean()),
                 "elevation_error_deg": math.degrees(float((ang.elevation_rad[0] - tgt[0, :, 1]).abs().mean())),
@@ -101,6 +109,7 @@ def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
             "rra@15": float(rra.mean()),
             "rra@15_se": float(rra.std(ddof=1) / math.sqrt(len(r))) if len(r) > 1 else 0.0,
             "pair_rre_deg_mean": float(np.mean([x["pair_rre_deg_mean"] for x in r])),
+            "direct_rra@15": float(np.mean([x["direct_rra@15"] for x in r])),
             "constant_rra@15": float(np.mean([x["constant_rra@15"] for x in r])),
             "constant_pair_rre_deg_mean": float(np.mean([x["constant_pair_rre_deg_mean"] for x in r])),
             "azimuth_within15": float(np.mean([x["azimuth_within15"] for x in r])),
@@ -110,14 +119,23 @@ def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "orbit_pose_eval.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "summary": summary,
                                                           "objects": rows}, indent=1))  # fmt: skip
-    print(
-        "| views | objects | RRA@15 | pair rotation error | constant: RRA@15, error | azimuth ±15° | elevation error |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    lines = [
+        f"`polysense eval-pose --dataset {cfg.dataset}{' --checkpoint ' + cfg.checkpoint if cfg.checkpoint else ''}` "
+        f"(view sets of `polysense eval "
+        f"--seed {cfg.seed}`)",
+        "",
+        "| views | objects | RRA@15 | pair rotation error | RRA@15 from view 0's readings | constant: RRA@15, error "
+        "| azimuth ±15° | elevation error |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for n, s in summary.items():
-        print(f"| {n} | {s['objects']} | {s['rra@15']:.3f} ± {s['rra@15_se']:.3f} | {s['pair_rre_deg_mean']:.1f}° | "
-              f"{s['constant_rra@15']:.3f}, {s['constant_pair_rre_deg_mean']:.1f}° | {s['azimuth_within15']:.3f} | "
-              f"{s['elevation_error_deg']:.1f}° |")  # fmt: skip
+        lines.append(
+            f"| {n} | {s['objects']} | {s['rra@15']:.3f} ± {s['rra@15_se']:.3f} | {s['pair_rre_deg_mean']:.1f}° | "
+            f"{s['direct_rra@15']:.3f} | {s['constant_rra@15']:.3f}, {s['constant_pair_rre_deg_mean']:.1f}° | "
+            f"{s['azimuth_within15']:.3f} | {s['elevation_error_deg']:.1f}° |"
+        )
+    (out / "orbit_pose_eval.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
     return summary
 
 

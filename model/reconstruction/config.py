@@ -45,16 +45,9 @@ class ReconstructConfig:
     reference, but are not placed (the network's relative pose is not usable, and test-time registration was
     measured to cost F-score and time: docs/probes/pose_free_without_registration.py)."""
     orbit_pose: Path | None = None
-    """Orbit-pose weights (model/orbit_pose.py; .safetensors + .json) that give the pose-free views' cameras; None:
-    the shipped ``model/checkpoints/orbit_pose.safetensors`` when it exists, else the network's camera head."""
-    pose_free_views: Literal["reference", "orbit"] = "reference"
-    """Without given poses: "reference" builds the output from the reference view and the query Gaussians (the
-    other views are not placed; their cameras still come from the orbit-pose network); "orbit" places every
-    view whose azimuth confidence is at least ``orbit_min_confidence`` by the orbit-pose cameras and fuses them
-    as given poses are fused (needs an orbit-pose network)."""
-    orbit_min_confidence: float = 0.0
-    """With ``pose_free_views="orbit"``: the least orbit-pose azimuth confidence (probability within one bin of
-    its mode) of a placed view; the others are not placed."""
+    """Orbit-pose weights (model/orbit_pose.py; .safetensors + .json) that give the pose-free views' cameras
+    (``cameras.json``; the views are still not placed: placing them by these cameras lost strict F@0.05 on
+    data/eval, docs/eval_test6/PROTOCOL.md); None: the shipped ``model/checkpoints/orbit_pose.safetensors``."""
     carve_dilate_px: int | None = 2
     """Multi-view silhouette carving before merging, with given poses only (model/reconstruction/silhouette.py):
     Gaussians that project onto the predicted background of another view, its mask grown by this many pixels,
@@ -96,10 +89,6 @@ class ReconstructConfig:
             isinstance(self.pose_scale, (int, float)) and math.isfinite(self.pose_scale) and self.pose_scale > 0
         ):
             bad.append(f"pose_scale must be 'auto' or a positive number, got {self.pose_scale!r}")
-        if self.pose_free_views not in ("reference", "orbit"):
-            bad.append(f"pose_free_views must be 'reference' or 'orbit', got {self.pose_free_views!r}")
-        if not 0.0 <= self.orbit_min_confidence <= 1.0:
-            bad.append(f"orbit_min_confidence must be in [0, 1], got {self.orbit_min_confidence!r}")
         if self.max_gaussians is not None and self.max_gaussians < 1:
             bad.append(f"max_gaussians must be positive or None, got {self.max_gaussians}")
         if self.carve_dilate_px is not None and self.carve_dilate_px < 0:

@@ -101,25 +101,23 @@ class Reconstructor:
         if path is None and ckpt.ORBIT_POSE_CHECKPOINT.is_file():
             path = ckpt.ORBIT_POSE_CHECKPOINT
         if path is None:
-            if self.config.pose_free_views == "orbit":
-                raise ValueError("pose_free_views='orbit' needs an orbit-pose network (ReconstructConfig.orbit_pose)")
             return None
         from polysense.model.evaluation.orbit_pose_eval import load_orbit_pose
 
         return load_orbit_pose(path).to(self.device)
 
     def _orbit_cameras(self, views: list[PreparedView]) -> tuple[np.ndarray, np.ndarray]:
-        """cam0_from_cam [V,4,4] of the views (network order, the reference first) from the orbit-pose network,
-        and each view's azimuth confidence [V] (1 for the reference)."""
-        from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode
+        """cam0_from_cam [V,4,4] of the views (network order, the reference first) from the orbit-pose network
+        (every ordered pair read, the azimuths synchronized: model/orbit_pose.py), and each view's azimuth
+        confidence [V] (1 for the reference)."""
+        from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode_synchronized
 
         x = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2).float().to(self.device)
         size = self.orbit_pose.cfg.image_size
         if x.shape[-1] != size:
             x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True).clamp(0, 1)
-        x = x[None]
-        with torch.inference_mode():
-            angles = decode(self.orbit_pose(x), self.orbit_pose.cfg)
+        with torch.inference_mode():  # every ordered pair's reading, synchronized
+            angles = decode_synchronized(self.orbit_pose.all_pair_logits(x[None]), self.orbit_pose.cfg)
         T = cam0_from_cam_from_orbit(angles)[0].double().cpu().numpy()
         return T, angles.azimuth_confidence[0].double().cpu().numpy()
 
@@ -277,17 +275,16 @@ class Reconstructor:
                 }
                 for i in range(v)
             ]
-        elif v > 1 and self.orbit_pose is not None:  # pose-free cameras from the orbit-pose network
+        elif v > 1 and self.orbit_pose is not None:  # pose-free: cameras from the orbit-pose network, not placed
             t0 = time.perf_counter()
             T, confidence = self._orbit_cameras(views)
             timings["orbit_pose"] = time.perf_counter() - t0
             out = with_poses(out, torch.from_numpy(T)[None].to(out.cam0_from_cam))
-            place = self.config.pose_free_views == "orbit"
             info = [
                 {
                     "view": i,
-                    "method": "reference" if i == 0 else ("orbit" if place else "not placed"),
-                    "trusted": i == 0 or (place and bool(confidence[i] >= self.config.orbit_min_confidence)),
+                    "method": "reference" if i == 0 else "not placed",
+                    "trusted": i == 0,
                     "azimuth_confidence": float(confidence[i]),
                 }
                 for i in range(v)
@@ -296,11 +293,10 @@ class Reconstructor:
             info = [{"view": i, "method": "reference" if i == 0 else "not placed", "trusted": i == 0} for i in range(v)]
         trusted = _trusted(info, v)
 
-        placed = cam0_from_cam is not None or (self.config.pose_free_views == "orbit" and trusted.sum() > 1)
-        fuse = placed and v > 1 and self.config.fuse_into_hull
+        fuse = cam0_from_cam is not None and v > 1 and self.config.fuse_into_hull
         if fuse:
             t0 = time.perf_counter()
-            out, hull_keep = self._fuse_into_hull(out, trusted)
+            out, hull_keep = self._fuse_into_hull(out)
             timings["hull_fusion"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.inference_mode():
@@ -312,7 +308,7 @@ class Reconstructor:
         if fuse:
             carved = pixel_set.index(hull_keep)
         else:
-            carving = v > 1 and self.config.carve_dilate_px is not None and placed
+            carving = v > 1 and self.config.carve_dilate_px is not None and given
             carved = self._carve(usable, out, trusted) if carving else usable
         timings["carve"] = time.perf_counter() - t0
         gaussians, merged = self._merge(carved, progress, timings)
@@ -431,15 +427,15 @@ class Reconstructor:
             input_order=np.asarray(order),
         )
 
-    def _fuse_into_hull(self, out: ReconOutput, trusted: np.ndarray) -> tuple[ReconOutput, torch.Tensor]:
-        """Placed views: each view's point map moved along its pixel rays into the visual hull of the other
-        placed views' predicted masks (model/reconstruction/hull_fusion.py; Gaussian scales follow the distance).
-        Returns the fused output and keep [V*H*W + Q] in ``pixel_gaussian_set`` order: foreground pixels whose
-        ray misses the hull, background pixels, query Gaussians outside it and the pixels of views that are not
-        ``trusted`` are dropped (views with an almost empty predicted mask do not vote)."""
+    def _fuse_into_hull(self, out: ReconOutput) -> tuple[ReconOutput, torch.Tensor]:
+        """Known poses: each view's point map moved along its pixel rays into the visual hull of the other views'
+        predicted masks (model/reconstruction/hull_fusion.py; Gaussian scales follow the distance). Returns the
+        fused output and keep [V*H*W + Q] in ``pixel_gaussian_set`` order: foreground pixels whose ray misses
+        the hull, background pixels and query Gaussians outside it are dropped (views with an almost empty
+        predicted mask do not vote)."""
         v, H, W = out.points_own.shape[1:4]
         fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
-        views = np.flatnonzero(trusted & (fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS))
+        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)
         slot = np.full(v, -1)
         slot[views] = np.arange(len(views))
         src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
@@ -451,7 +447,6 @@ class Reconstructor:
         cfg = self.config.hull_fusion
         fg, K = fusion_masks(out.fg_prob[0].float().cpu().numpy()[views], model_intrinsics(out)[views], cfg)
         _, keep, ratio = fuse_into_hull(means, src, T, K, fg, cfg)
-        keep[: v * H * W].reshape(v, -1)[~trusted] = False
         r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
         fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
         return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)

@@ -81,6 +81,44 @@ def test_local_correlation_matches_a_per_pixel_reference():
     torch.testing.assert_close(got, want)
 
 
+def test_synchronize_finds_the_exhaustive_optimum_and_recovers_consistent_readings():
+    from polysense.model.orbit_pose import synchronize, synchronize_exhaustive
+
+    g = torch.Generator().manual_seed(0)
+    for v in (2, 3, 4):
+        logp = torch.randn(v, v, 8, generator=g).log_softmax(-1)
+        bins, cond = synchronize(logp)
+        best = synchronize_exhaustive(logp)
+        pairs = [(i, j) for i in range(v) for j in range(v) if i != j]
+        total = [sum(float(logp[i, j, (a[j] - a[i]) % 8]) for i, j in pairs) for a in (bins, best)]
+        assert total[0] == pytest.approx(total[1])  # the same optimum (ties aside)
+        torch.testing.assert_close(cond.sum(-1), torch.ones(v, dtype=cond.dtype))
+    truth = torch.tensor([0, 5, 2, 7, 3])  # consistent but noisy readings: every pair sees truth_j - truth_i
+    noisy = torch.randn(5, 5, 8, generator=g) * 0.5
+    for i in range(5):
+        for j in range(5):
+            noisy[i, j, (truth[j] - truth[i]) % 8] += 3.0
+    noisy[0, 1] = torch.roll(noisy[0, 1], 3)  # one wrong direct reading of view 1
+    bins, _ = synchronize(noisy.log_softmax(-1))
+    assert bins.tolist() == truth.tolist()
+
+
+def test_all_pair_logits_agree_with_the_reference_first_forward():
+    torch.manual_seed(0)
+    net = OrbitPoseNet().eval()
+    rgb = torch.rand(1, 4, 3, 64, 64)
+    with torch.no_grad():
+        a, b = net(rgb), net.all_pair_logits(rgb, mirror_average=False)
+    torch.testing.assert_close(b.azimuth_logits[0, 1:], a.azimuth_logits[0, 1:], atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.elevation_logits, a.elevation_logits)
+    assert (b.azimuth_logits.diagonal(dim1=0, dim2=1) == 0).all()
+    with torch.no_grad():  # the mirror-averaged reading of a set equals that of the mirrored set, negated
+        m, mm = net.all_pair_logits(rgb), net.all_pair_logits(rgb.flip(-1))
+    rev = torch.remainder(-torch.arange(net.cfg.azimuth_bins), net.cfg.azimuth_bins)
+    torch.testing.assert_close(mm.azimuth_logits[..., rev], m.azimuth_logits, atol=1e-5, rtol=0)
+    torch.testing.assert_close(mm.log_radius, m.log_radius, atol=1e-6, rtol=0)
+
+
 def test_pair_head_is_equivariant_to_the_order_of_the_other_views():
     torch.manual_seed(0)
     net = OrbitPoseNet().eval()
@@ -190,7 +228,7 @@ def recon_setup(tmp_path_factory):
 
 
 def test_pose_free_cameras_come_from_the_orbit_pose_network(recon_setup):
-    from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode
+    from polysense.model.orbit_pose import cam0_from_cam_from_orbit, decode_synchronized
     from polysense.model.reconstruction.config import ReconstructConfig
     from polysense.model.reconstruction.reconstruct import Reconstructor
 
@@ -202,24 +240,21 @@ def test_pose_free_cameras_come_from_the_orbit_pose_network(recon_setup):
     x = torch.from_numpy(np.stack([v.image for v in rec.views])).permute(0, 3, 1, 2)[None].float()
     x = torch.nn.functional.interpolate(x[0], size=(64, 64), mode="bilinear", antialias=True).clamp(0, 1)[None]
     with torch.no_grad():
-        want = cam0_from_cam_from_orbit(decode(rec.orbit_pose(x), rec.orbit_pose.cfg))[0].double().numpy()
+        angles = decode_synchronized(rec.orbit_pose.all_pair_logits(x), rec.orbit_pose.cfg)
+    want = cam0_from_cam_from_orbit(angles)[0].double().numpy()
     np.testing.assert_allclose(res.cam0_from_cam, want, atol=1e-5)
     assert set(res.gaussians.view_index.unique().tolist()) <= {-1, 0}  # only the reference view is placed
 
-    placed = Reconstructor(dataclasses.replace(cfg, pose_free_views="orbit")).reconstruct(images)
-    assert {1, 2} & set(placed.gaussians.view_index.unique().tolist())  # other views now add Gaussians
-    assert placed.view_trusted.all()
-    none = Reconstructor(dataclasses.replace(cfg, pose_free_views="orbit", orbit_min_confidence=1.0))
-    assert none.reconstruct(images).view_trusted.tolist() == [True, False, False]
 
-
-def test_orbit_placement_without_an_orbit_pose_network_is_a_clear_error(recon_setup, monkeypatch):
+def test_without_an_orbit_pose_network_the_camera_head_gives_the_cameras(recon_setup, monkeypatch):
     from polysense.model import checkpoint as ckpt
     from polysense.model.reconstruction.config import ReconstructConfig
     from polysense.model.reconstruction.reconstruct import Reconstructor
 
-    recon, _, _ = recon_setup
+    recon, _, images = recon_setup
     monkeypatch.setattr(ckpt, "ORBIT_POSE_CHECKPOINT", recon.with_name("absent.safetensors"))
-    with pytest.raises(ValueError, match="orbit-pose network"):
-        Reconstructor(ReconstructConfig(checkpoint=recon, pose_free_views="orbit"))
-    assert Reconstructor(ReconstructConfig(checkpoint=recon)).orbit_pose is None
+    rec = Reconstructor(ReconstructConfig(checkpoint=recon, reference="first"))
+    assert rec.orbit_pose is None
+    res = rec.reconstruct(images)
+    np.testing.assert_allclose(res.cam0_from_cam, res.output.cam0_from_cam[0].double().numpy(), atol=1e-6)
+    assert all("azimuth_confidence" not in a for a in rec.alignment_info)
