@@ -41,6 +41,7 @@ STAGES = (
     "load_images",
     "reference_view",
     "network",
+    "orbit_pose",
     "hull_fusion",
     "merge",
     "write_gaussians",
@@ -241,9 +242,10 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
             else ""
         ),
         "",
-        "| views | load images s | reference view s | network s | merge s | write PLY s | mesh s | wall s, pose-free | "
-        "hull fusion s | wall s, known poses | wall s, previous | Gaussians written | pixel Gaussians | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| views | load images s | reference view s | network s | orbit pose s | merge s | write PLY s | mesh s | "
+        "wall s, pose-free | hull fusion s | wall s, known poses | wall s, previous | Gaussians written | "
+        "pixel Gaussians | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         keys = (
@@ -251,6 +253,7 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
             "load_images",
             "reference_view",
             "network",
+            "orbit_pose",
             "merge",
             "write_gaussians",
             "mesh",

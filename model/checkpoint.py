@@ -310,3 +310,26 @@ def load_optimizer(path: str | os.PathLike, optimizer: torch.optim.Optimizer) ->
         state.setdefault(int(idx), {})[field] = val
     optimizer.load_state_dict({"state": state, "param_groups": data["param_groups"]})
     return data.get("extra", {})
+
+
+def load_orbit_pose(path: str | Path):
+    """An :class:`OrbitPoseNet` from ``path`` (.safetensors) and its ``.json`` config; InputError naming the file
+    when either is missing or does not fit."""
+    from polysense.model.orbit_pose import OrbitPoseConfig, OrbitPoseNet
+
+    path = Path(path)
+    cfg_file = config_path(path)
+    if not cfg_file.is_file():
+        raise InputError(f"{cfg_file}: missing (the orbit-pose config beside {path.name})")
+    try:
+        raw = json.loads(cfg_file.read_text())["orbit_pose_config"]
+        raw = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
+        cfg = OrbitPoseConfig(**raw)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{cfg_file}: not an orbit-pose config ({exc})") from None
+    net = OrbitPoseNet(cfg)
+    try:
+        net.load_state_dict(read_safetensors(path))
+    except RuntimeError as exc:
+        raise InputError(f"{path}: weights do not fit {cfg_file.name} ({str(exc)[:200]})") from None
+    return net.eval()

@@ -276,11 +276,10 @@ def _view_scores(logp: Tensor, a: Tensor, k: int) -> Tensor:
     """[A] summed log-probabilities of every bin for view k's azimuth, the others held at ``a``."""
     v, _, n = logp.shape
     b = torch.arange(n, device=logp.device)
-    score = torch.zeros(n, dtype=logp.dtype, device=logp.device)
-    for i in range(v):
-        if i != k:
-            score = score + logp[i, k, torch.remainder(b - a[i], n)] + logp[k, i, torch.remainder(a[i] - b, n)]
-    return score
+    into_k = logp[:, k].gather(1, torch.remainder(b[None] - a[:, None], n))  # [V, A]: view i's reading of k
+    from_k = logp[k].gather(1, torch.remainder(a[:, None] - b[None], n))  # [V, A]: k's reading of view i
+    others = torch.arange(v, device=logp.device) != k
+    return (into_k + from_k)[others].sum(0)
 
 
 def _total(logp: Tensor, a: Tensor) -> Tensor:

@@ -20,8 +20,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from polysense.core.errors import InputError
-
 
 @dataclasses.dataclass(frozen=True)
 class OrbitPoseEvalConfig:
@@ -35,30 +33,6 @@ class OrbitPoseEvalConfig:
     threads: int = 2
 
 
-def load_orbit_pose(path: str | Path):
-    """An :class:`OrbitPoseNet` from ``path`` (.safetensors) and its ``.json`` config; InputError naming the file
-    when either is missing or does not fit."""
-    from polysense.model.checkpoint import config_path, read_safetensors
-    from polysense.model.orbit_pose import OrbitPoseConfig, OrbitPoseNet
-
-    path = Path(path)
-    cfg_file = config_path(path)
-    if not cfg_file.is_file():
-        raise InputError(f"{cfg_file}: missing (the orbit-pose config beside {path.name})")
-    try:
-        raw = json.loads(cfg_file.read_text())["orbit_pose_config"]
-        raw = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
-        cfg = OrbitPoseConfig(**raw)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"{cfg_file}: not an orbit-pose config ({exc})") from None
-    net = OrbitPoseNet(cfg)
-    try:
-        net.load_state_dict(read_safetensors(path))
-    except RuntimeError as exc:
-        raise InputError(f"{path}: weights do not fit {cfg_file.name} ({str(exc)[:200]})") from None
-    return net.eval()
-
-
 def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
     from polysense.model.evaluation.evaluate import view_order
     from polysense.model.evaluation.metrics import camera_errors
@@ -66,7 +40,7 @@ def evaluate(cfg: OrbitPoseEvalConfig) -> dict:
     from polysense.model.training.train_orbit_pose import make_batch, pack_root
 
     torch.set_num_threads(cfg.threads)
-    from polysense.model.checkpoint import ORBIT_POSE_CHECKPOINT
+    from polysense.model.checkpoint import ORBIT_POSE_CHECKPOINT, load_orbit_pose
 
     net = load_orbit_pose(cfg.checkpoint or ORBIT_POSE_CHECKPOINT)
     pack = pack_root(Path(cfg.dataset), net.cfg.image_size)

@@ -102,7 +102,7 @@ class Reconstructor:
             path = ckpt.ORBIT_POSE_CHECKPOINT
         if path is None:
             return None
-        from polysense.model.evaluation.orbit_pose_eval import load_orbit_pose
+        from polysense.model.checkpoint import load_orbit_pose
 
         return load_orbit_pose(path).to(self.device)
 

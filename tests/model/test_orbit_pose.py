@@ -197,7 +197,7 @@ def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
 
 def test_orbit_pose_checkpoints_that_do_not_fit_are_clear_errors(tmp_path):
     from polysense.core.errors import InputError
-    from polysense.model.evaluation.orbit_pose_eval import load_orbit_pose
+    from polysense.model.checkpoint import load_orbit_pose
 
     bad = tmp_path / "w.safetensors"
     bad.write_bytes(b"\x80\x04not a safetensors file")
