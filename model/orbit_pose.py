@@ -370,10 +370,3 @@ def cam0_from_cam_from_orbit(angles: OrbitAngles) -> Tensor:
     """[B, V, 4, 4] ``cam0_from_cam`` of every view from decoded orbit angles (view 0 the identity)."""
     w = world_from_cam_orbit(angles.azimuth_rad, angles.elevation_rad, angles.radius)  # [B, V, 4, 4]
     return torch.linalg.inv(w[:, :1]) @ w
-
-
-def orbit_angles_from_world_from_cam(world_from_cam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(azimuth, elevation, radius) [...] of look-at cameras' centres (the training targets)."""
-    eye = world_from_cam[..., :3, 3]
-    r = eye.norm(dim=-1)
-    return torch.atan2(eye[..., 1], eye[..., 0]), torch.asin((eye[..., 2] / r.clamp(min=1e-9)).clamp(-1, 1)), r

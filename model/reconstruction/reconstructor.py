@@ -59,11 +59,13 @@ class Reconstructor:
         *,
         model: ReconNet | None = None,
         sensors: tuple[str, ...] | None = None,
+        orbit_pose: torch.nn.Module | None = None,
     ) -> None:
         """``config``: every setting (None: the defaults); the network is loaded from ``config.checkpoint`` on
         ``config.device`` unless ``model`` is given (then ``config.checkpoint`` is only what reports name).
         ``sensors``: what ``model``'s extra input channels are (None: inferred from its ``in_channels``,
-        :func:`polysense.model.checkpoint.checkpoint_sensors`); a loaded checkpoint's come from its JSON."""
+        :func:`polysense.model.checkpoint.checkpoint_sensors`); a loaded checkpoint's come from its JSON.
+        ``orbit_pose``: an already loaded orbit-pose network (None: from ``config.orbit_pose``)."""
         if config is not None and not isinstance(config, ReconstructConfig):
             raise TypeError(
                 "Reconstructor takes a ReconstructConfig (model/reconstruction/config.py), e.g. "
@@ -81,7 +83,7 @@ class Reconstructor:
             self.sensors = ckpt.load_sensors(self.config.checkpoint)
         """The sensors whose channels the network reads after RGB (polarization before lidar; () for RGB)."""
         self.device = torch.device(self.config.device)
-        self.orbit_pose = self._load_orbit_pose()
+        self.orbit_pose = orbit_pose if orbit_pose is not None else self._load_orbit_pose()
         """The orbit-pose network giving pose-free cameras (model/orbit_pose.py), or None (the camera head's)."""
         self.reference_info: dict = {}
         """The last choice (report.json's ``reference``): the chosen input view and, per view, its foreground
@@ -94,7 +96,10 @@ class Reconstructor:
     def with_config(self, config: ReconstructConfig) -> Reconstructor:
         """A Reconstructor with ``config`` on this one's network (no reload; ``config.checkpoint`` and
         ``config.device`` are not looked at), with no views yet."""
-        return Reconstructor(config, model=self.model, sensors=self.sensors)
+        same = config.orbit_pose == self.config.orbit_pose
+        return Reconstructor(
+            config, model=self.model, sensors=self.sensors, orbit_pose=self.orbit_pose if same else None
+        )
 
     def _load_orbit_pose(self):
         path = self.config.orbit_pose

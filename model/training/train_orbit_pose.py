@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from polysense.core import dataset_format
+from polysense.core import dataset_format, frames
 from polysense.core.errors import InputError
 from polysense.model.orbit_pose import (
     OrbitPoseConfig,
@@ -34,7 +34,6 @@ from polysense.model.orbit_pose import (
     circular_soft_labels,
     decode,
     linear_soft_labels,
-    orbit_angles_from_world_from_cam,
 )
 from polysense.model.training.data import DataConfig, read_meta, resize_area, split_of
 
@@ -90,8 +89,7 @@ def pack_root(root: Path, size: int) -> dict[str, np.ndarray]:
             a = a[top : top + side, left : left + side]
             premul = np.concatenate([a[..., :3] * a[..., 3:], a[..., 3:]], -1)
             views.append(np.round(resize_area(premul, size) * 255).astype(np.uint8))
-            az, el, r = orbit_angles_from_world_from_cam(torch.as_tensor(np.asarray(cam.world_from_cam)))
-            cam_angles.append([float(az), float(el), float(r)])
+            cam_angles.append(frames.orbit_angles_from_eye_world(np.asarray(cam.world_from_cam)[:3, 3]))
         rgba.append(np.stack(views))
         angles.append(np.asarray(cam_angles, np.float32))
         val.append(split_of(meta, DataConfig()) == "val")

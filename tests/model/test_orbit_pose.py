@@ -18,7 +18,6 @@ from polysense.model.orbit_pose import (
     cam0_from_cam_from_orbit,
     circular_mode,
     circular_soft_labels,
-    orbit_angles_from_world_from_cam,
     window_confidence,
     world_from_cam_orbit,
 )
@@ -33,8 +32,7 @@ def test_world_from_cam_orbit_matches_the_look_at_reference():
         ref = frames.look_at_world_from_cam_cv(frames.orbit_eye_world(r, el, az), np.zeros(3))
         got = world_from_cam_orbit(*(torch.tensor(x, dtype=torch.float64) for x in (az, el, r))).numpy()
         np.testing.assert_allclose(got, ref, atol=1e-12)
-        back = orbit_angles_from_world_from_cam(torch.as_tensor(ref))
-        np.testing.assert_allclose([float(b) for b in back], [az, el, r], atol=1e-9)
+        np.testing.assert_allclose(frames.orbit_angles_from_eye_world(got[:3, 3]), [az, el, r], atol=1e-9)
 
 
 def test_relative_cameras_do_not_depend_on_the_world_azimuth():
@@ -164,8 +162,8 @@ def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
 
     first = sorted(p for p in root.iterdir() if (p / "cameras.json").is_file())[0]
     cams, _ = dataset_format.read_cameras(first)
-    want = orbit_angles_from_world_from_cam(torch.as_tensor(np.asarray(cams[2].world_from_cam)))
-    np.testing.assert_allclose(pack["angles"][0, 2], [float(x) for x in want], atol=1e-6)
+    want = frames.orbit_angles_from_eye_world(np.asarray(cams[2].world_from_cam)[:3, 3])
+    np.testing.assert_allclose(pack["angles"][0, 2], want, atol=1e-6)
 
     small = OrbitPoseConfig(channels=(8, 16), head_channels=16, hidden=32)
     cfg = top.OrbitPoseTrainConfig(
