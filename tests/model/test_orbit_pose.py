@@ -188,8 +188,7 @@ def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
         )
     )  # fmt: skip
     assert set(ev) == {"2", "4"} and ev["4"]["objects"] == 3
-    # the constant answer's pairs are the ground truth's own rotations: all views at one pose is 0 degrees off
-    # only where two views share a pose, which the fixture's sampled cameras never do
+    # the constant answer (every view at the reference's pose) is far off the fixture's sampled cameras
     assert ev["4"]["constant_rra@15"] < 1.0 and 0.0 <= ev["4"]["rra@15"] <= 1.0
 
 
