@@ -1,4 +1,4 @@
-"""Relative pose of object-centric views as classification over orbit angles (a learned, closed-form-free head).
+"""Relative pose of object-centric views as classification over orbit angles (the pose-free cameras).
 
 The generator's cameras (and the captures polysense targets) orbit the object: each looks at the object's
 centre from azimuth ``az``, elevation ``el`` and radius ``r`` with zero roll, world +Z up
@@ -9,14 +9,18 @@ three numbers per view, two of them readable from one image:
   the object appears; elevation is classified over bins, the log radius regressed;
 * ``az_i - az_0`` per view pair (pair head): a **local correlation volume** (a cost volume over displacements,
   as optical-flow networks build) between the features of view ``i`` and those of view 0, and of view 0
-  mirrored left-right (what the far side of a shape looks like), plus both views' features at the same pixels,
-  feeds a small convolutional classifier over azimuth bins. Explicit matching gives a small network the correspondence
-  signal that global attention from scratch did not learn (docs/model_training.md), and a classifier over
-  bins cannot collapse to one mean pose the way a regressed camera token did: an ambiguous pair spreads its
-  probability instead, and that spread is the pose's confidence (:func:`window_confidence`).
+  mirrored left-right (what the far side of a shape looks like), plus both views' features at the same
+  pixels, feeds a small convolutional classifier over azimuth bins. Explicit matching gives a small network
+  the correspondence signal that global attention from scratch did not learn (docs/model_training.md), and a
+  classifier over bins cannot collapse to one mean pose the way a regressed camera token did: an ambiguous
+  pair spreads its probability instead.
+
+At inference every ordered pair is read (:meth:`OrbitPoseNet.all_pair_logits`, mirror-averaged) and the
+azimuths are chosen jointly (:func:`synchronize`). Measured in docs/notes/0018-orbit-pose-network.md.
 
 Reading order: :class:`OrbitPoseConfig`, :class:`OrbitPoseNet` (encoder, single-view head, pair head),
-:func:`decode` (bins to angles), :func:`cam0_from_cam_from_orbit` (angles to OpenCV ``cam0_from_cam``).
+:func:`decode` (bins to angles), :func:`synchronize` / :func:`decode_synchronized` (every pair's reading),
+:func:`cam0_from_cam_from_orbit` (angles to OpenCV ``cam0_from_cam``).
 """
 
 from __future__ import annotations
