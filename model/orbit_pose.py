@@ -374,3 +374,16 @@ def cam0_from_cam_from_orbit(angles: OrbitAngles) -> Tensor:
     """[B, V, 4, 4] ``cam0_from_cam`` of every view from decoded orbit angles (view 0 the identity)."""
     w = world_from_cam_orbit(angles.azimuth_rad, angles.elevation_rad, angles.radius)  # [B, V, 4, 4]
     return torch.linalg.inv(w[:, :1]) @ w
+
+
+def pair_rotation_errors_deg(cam0_from_cam_pred: Tensor, cam0_from_cam_gt: Tensor) -> Tensor:
+    """[B, V(V-1)/2] angle (deg) between predicted and true relative rotations of every view pair i < j
+    (``metrics.camera_errors``' pair errors, batched in torch for the training loop's validation)."""
+    v = cam0_from_cam_pred.shape[1]
+    i, j = torch.triu_indices(v, v, 1)
+    rp, rg = cam0_from_cam_pred[..., :3, :3], cam0_from_cam_gt[..., :3, :3]
+    rel_p = rp[:, i].transpose(-1, -2) @ rp[:, j]
+    rel_g = rg[:, i].transpose(-1, -2) @ rg[:, j]
+    d = rel_p.transpose(-1, -2) @ rel_g
+    cos = ((d.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.arccos(cos))

@@ -165,10 +165,9 @@ def loss_terms(out, target: torch.Tensor, cfg: OrbitPoseTrainConfig) -> dict[str
 
 @torch.no_grad()
 def validate(net: OrbitPoseNet, rgba: np.ndarray, angles: np.ndarray, views: int) -> dict[str, float]:
-    """Held-out accuracy: azimuth within 15 deg (pairs with view 0), elevation error, and metrics.camera_errors'
-    RRA@15 over all view pairs of the composed cameras."""
-    from polysense.model.evaluation.metrics import camera_errors
-    from polysense.model.orbit_pose import world_from_cam_orbit
+    """Held-out accuracy: azimuth within 15 deg (pairs with view 0), elevation error, and RRA@15 over all view
+    pairs of the composed cameras (as ``metrics.camera_errors`` counts it)."""
+    from polysense.model.orbit_pose import pair_rotation_errors_deg, world_from_cam_orbit
 
     net.eval()
     az_ok, el_err, rad_err, rra = [], [], [], []
@@ -179,10 +178,10 @@ def validate(net: OrbitPoseNet, rgba: np.ndarray, angles: np.ndarray, views: int
         az_ok.append((d.abs() < math.radians(15)).float().flatten())
         el_err.append((ang.elevation_rad - tgt[..., 1]).abs().flatten())
         rad_err.append((ang.radius / tgt[..., 2] - 1).abs().flatten())
-        pred = cam0_from_cam_from_orbit(ang).double().numpy()
+        pred = cam0_from_cam_from_orbit(ang).double()
         w = world_from_cam_orbit(tgt[..., 0], tgt[..., 1], tgt[..., 2]).double()
-        gt = (torch.linalg.inv(w[:, :1]) @ w).numpy()
-        rra += [camera_errors(p, g)["rra@15"] for p, g in zip(pred, gt)]
+        gt = torch.linalg.inv(w[:, :1]) @ w
+        rra += (pair_rotation_errors_deg(pred, gt) < 15).double().mean(1).tolist()
     net.train()
     return {
         "azimuth_within15": float(torch.cat(az_ok).mean()),

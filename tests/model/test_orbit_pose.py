@@ -49,6 +49,21 @@ def test_relative_cameras_do_not_depend_on_the_world_azimuth():
     torch.testing.assert_close(got, truth, atol=1e-10, rtol=0)
 
 
+def test_pair_rotation_errors_match_the_evaluation_metric():
+    from polysense.model.evaluation.metrics import camera_errors
+    from polysense.model.orbit_pose import pair_rotation_errors_deg
+
+    rng = np.random.default_rng(2)
+    ang = torch.tensor(rng.uniform([-3, -0.2, 1.5], [3, 0.7, 2.2], (3, 5, 3)))
+    noisy = ang + torch.tensor(rng.normal(0, 0.3, (3, 5, 3)))
+    to_c0 = lambda a: (lambda w: torch.linalg.inv(w[:, :1]) @ w)(world_from_cam_orbit(a[..., 0], a[..., 1], a[..., 2]))  # noqa: E731
+    pred, gt = to_c0(noisy), to_c0(ang)
+    got = (pair_rotation_errors_deg(pred, gt) < 15).double().mean(1)
+    want = [camera_errors(p.numpy(), g.numpy())["rra@15"] for p, g in zip(pred, gt)]
+    np.testing.assert_allclose(got.numpy(), want)
+    assert 0 < float(got.mean()) < 1  # the noise leaves some pairs within 15 degrees and some beyond
+
+
 def test_soft_labels_decode_back_to_their_angle():
     cfg = OrbitPoseConfig()
     angles = torch.tensor([0.0, 0.3, 3.0, 6.1, 2 * math.pi - 0.05])
