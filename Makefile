@@ -68,7 +68,7 @@ bench: setup
 # 1. release 0.2's weights: 450 objects (~6 min), the `cpu` preset (9,000 steps, ~70 min);
 # 2. the same 450 objects rendered at 128² (~40 min) and 4,028 new ones at 64² (seed 100, ~62 min);
 # 3. the `cpu_shared` preset fine-tuned from step 1 on both (3,000 steps, 2-6 views, ~45 min);
-# 4. the orbit-pose network (pose-free cameras) on 5,000 objects of data/train5k + data/train128 (7,000 steps, ~71 min).
+# 4. the orbit-pose network (pose-free cameras) on 5,000 objects of data/train5k + data/train128 (7,000 steps, ~74 min).
 # The training curves in docs/training/ are the runs' own files, copied.
 TRAIN_GEN := --views 8 --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
   --points.uniform-count 0 --no-write-glb
