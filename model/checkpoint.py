@@ -312,6 +312,16 @@ def load_optimizer(path: str | os.PathLike, optimizer: torch.optim.Optimizer) ->
     return data.get("extra", {})
 
 
+def save_orbit_pose(path: str | os.PathLike, net: torch.nn.Module, meta: dict | None = None) -> Path:
+    """Write an :class:`~polysense.model.orbit_pose.OrbitPoseNet`'s weights (``path``, .safetensors) and its
+    config (``.json``), as :func:`load_orbit_pose` reads them; returns ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_save_safetensors(net.state_dict(), path)
+    _atomic_write_json(config_path(path), {"orbit_pose_config": dataclasses.asdict(net.cfg), "meta": meta or {}})
+    return path
+
+
 def load_orbit_pose(path: str | Path):
     """An :class:`OrbitPoseNet` from ``path`` (.safetensors) and its ``.json`` config; InputError naming the file
     when either is missing or does not fit."""

@@ -107,9 +107,7 @@ class Reconstructor:
             path = ckpt.ORBIT_POSE_CHECKPOINT
         if path is None:
             return None
-        from polysense.model.checkpoint import load_orbit_pose
-
-        return load_orbit_pose(path).to(self.device)
+        return ckpt.load_orbit_pose(path).to(self.device)
 
     def _orbit_cameras(self, views: list[PreparedView]) -> tuple[np.ndarray, np.ndarray]:
         """cam0_from_cam [V,4,4] of the views (network order, the reference first) from the orbit-pose network

@@ -194,15 +194,8 @@ def validate(net: OrbitPoseNet, rgba: np.ndarray, angles: np.ndarray, views: int
 # --- the run -------------------------------------------------------------------------------------------
 
 
-def _save(net: OrbitPoseNet, path: Path, meta: dict) -> None:
-    from polysense.model.checkpoint import _atomic_save_safetensors, _atomic_write_json, config_path
-
-    _atomic_save_safetensors(net.state_dict(), path)
-    _atomic_write_json(config_path(path), {"orbit_pose_config": dataclasses.asdict(net.cfg), "meta": meta})
-
-
 def train(cfg: OrbitPoseTrainConfig) -> dict:
-    from polysense.model.checkpoint import read_safetensors
+    from polysense.model.checkpoint import read_safetensors, save_orbit_pose
 
     torch.set_num_threads(cfg.threads)
     run = Path(cfg.run_dir)
@@ -252,7 +245,9 @@ def train(cfg: OrbitPoseTrainConfig) -> dict:
             print(json.dumps(row), flush=True)
             from polysense.model.checkpoint import save_optimizer
 
-            _save(net, weights, {"step": step, "data_roots": list(cfg.data_roots), "train_objects": len(train_idx)})
+            save_orbit_pose(
+                weights, net, {"step": step, "data_roots": list(cfg.data_roots), "train_objects": len(train_idx)}
+            )
             save_optimizer(state_path, opt, {"step": step})
             (run / "curve.json").write_text(json.dumps(curve, indent=1))
             t0, seen, acc = time.perf_counter(), 0, {}

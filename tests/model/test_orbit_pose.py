@@ -234,7 +234,7 @@ def recon_setup(tmp_path_factory):
     torch.manual_seed(0)
     recon = ckpt.save_model(d / "tiny.safetensors", ReconNet(preset("tiny").model))
     pose = OrbitPoseNet(OrbitPoseConfig(channels=(8, 16), head_channels=16, hidden=32))
-    top._save(pose, d / "orbit.safetensors", {})
+    ckpt.save_orbit_pose(d / "orbit.safetensors", pose)
     images = [str(root / "fake-box-000" / "rgb" / f"{i:04d}.png") for i in range(3)]
     return recon, d / "orbit.safetensors", images
 
