@@ -22,7 +22,9 @@ the RGB files, and scored with the protocol of :mod:`polysense.model.evaluation.
   pose-free only the reference view's depth, see ``Result.mesh_views``);
 * the strict score of the same three outputs (``<output>_strict``): the same correspondences' Umeyama similarity
   alone, no ICP (:mod:`polysense.model.evaluation.strict_score`'s rule), so a wrong pose or shape is not aligned
-  away; ``polysense compare`` reports it for every method;
+  away; ``polysense compare`` reports it for every method. With ``--oracle-poses`` the output is in view 0's
+  given camera frame and the poses' units, so the strict similarity is that camera's ``world_from_cam``
+  (nothing fitted, as for the other methods given ground-truth poses);
 * normal error: merged Gaussians' normals vs nearest GT normals (unoriented) and per-pixel predicted
   normals vs GT normal maps (oriented, GT foreground pixels);
 * depth AbsRel / delta<1.25 per view after median scaling; camera rotation / translation errors;
@@ -146,12 +148,16 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
             else M.align_without_correspondences(merged_pts, gt_pts)
         )
         ok = np.isfinite(pred_corr).all(1)
-        strict_sim = M.umeyama(pred_corr[ok], gt_corr[ok]) if ok.sum() >= 3 else None  # no ICP: the strict score
+        if cfg.oracle_poses:  # the output frame is view 0's given camera, in the poses' units: nothing to fit
+            strict_sim = np.asarray(obj.world_from_cam[ids[0]], np.float64)
+        else:  # no ICP: the strict score
+            strict_sim = M.umeyama(pred_corr[ok], gt_corr[ok]) if ok.sum() >= 3 else None
         scale = M.similarity_scale(sim)
         rot = sim[:3, :3] / scale
         rec_out: dict = {"uid": obj.uid, "family": meta.get("family", obj.family), "categories": list(meta.get("categories", obj.categories)),
                          "shape_tags": list(meta.get("shape_tags", [])), "views": n, "view_ids": ids, "reference_view": ref,
-                         "count_merged": len(result.gaussians), "count_pixel": len(result.pixel_gaussians), "alignment_scale": scale}  # fmt: skip
+                         "count_merged": len(result.gaussians), "count_pixel": len(result.pixel_gaussians), "alignment_scale": scale,
+                         "strict_alignment": "view 0's given camera" if cfg.oracle_poses else "pixels"}  # fmt: skip
         # --- point-set scores for the three outputs
         # the pixel-aligned output as ``reconstruct --no-merge`` writes it: placed views and queries only
         pg = result.pixel_gaussians

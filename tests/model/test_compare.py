@@ -78,7 +78,9 @@ def test_polysense_methods_run_and_share_one_reconstruction(dataset, tmp_path, o
     assert set(recs) == set(cfg.methods)
     for r in recs.values():
         assert r["status"] in ("ok", "partial"), r["detail"]
-        assert r["alignment"]["method"] == "pixels" and r["strict"] is not None
+        # the poses given fix the oracle's frame (view 0's camera, scale 1); the pose-free outputs are fitted
+        want = "reference_camera" if r["method"] == "polysense-oracle" else "pixels"
+        assert r["alignment"]["method"] == want and r["strict"] is not None
     assert recs["pixel"]["seconds"] <= recs["polysense"]["seconds"]
     assert "minus" in recs["pixel"]["seconds_note"] and "poses given" in recs["polysense-oracle"]["seconds_note"]
     assert recs["polysense-oracle"]["reference_view"] == 0

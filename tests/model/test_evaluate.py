@@ -108,6 +108,7 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
     for r in recs:
         assert r["camera"]["rotation_error_deg_mean"] < 0.01  # float32 round trip through the network output
         assert np.isfinite(r["camera"]["registration_error"])
+        assert r["strict_alignment"] == "view 0's given camera"  # the poses fix the frame: nothing is fitted
 
 
 def test_diagnose_views_table(dataset, tmp_path):

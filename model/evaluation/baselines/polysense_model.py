@@ -7,7 +7,8 @@ predictions.
   writes them: opacity >= 0.02, views the model does not place left out (``polysense eval``'s "pixel"
   column keeps every view's);
 * ``polysense-oracle``: the merged Gaussians with the ground-truth relative poses given (``cam0_from_cam``;
-  ``polysense eval --oracle-poses``);
+  ``polysense eval --oracle-poses``); its strict frame is view 0's ground-truth camera at scale 1 (the poses
+  fix it), not a similarity fitted on the reference view's pixels;
 * ``hull``: the visual hull (:mod:`.visual_hull`) of the model's predicted masks (foreground probability > 0.5,
   at the model's pixel grid and predicted intrinsics) with its estimated poses (``Result.cam0_from_cam``: the
   network's for every view but the reference, which pose-free polysense does not place itself;
@@ -236,4 +237,6 @@ class PolysenseRunner:
         t0 = time.perf_counter()
         result = rec.reconstruct(images, cam0_from_cam=given)
         wall = time.perf_counter() - t0
-        return self._output(result, result.gaussians, views, wall, "reconstruct wall time (poses given)", 3)
+        out = self._output(result, result.gaussians, views, wall, "reconstruct wall time (poses given)", 3)
+        # view 0's given camera and the poses' units fix the frame: no pixel similarity is fitted (strict_score)
+        return dataclasses.replace(out, reference_pixel_points=None)
