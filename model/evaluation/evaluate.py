@@ -273,7 +273,7 @@ def markdown_report(summary: dict) -> str:
             ("mesh_chamfer", 4), ("mesh_fscore@0.05", 3), ("mesh_strict_fscore@0.05", 3), ("normal_mean_deg", 1),
             ("pixel_normal_mean_deg", 1), ("abs_rel", 3), ("delta_1.25", 3), ("rot_err_deg", 1), ("trans_err", 3), ("reg_err", 3), ("views_left_out", 2), ("time_s", 3)]  # fmt: skip
     lines = ["# polysense eval", "", f"Dataset `{summary['config']['dataset']}`, checkpoint `{summary['config']['reconstruct']['checkpoint']}`, split `{summary['config']['split']}`, "
-             f"{summary['objects']} objects. Protocol: `polysense/model/evaluation/metrics.py` and `model/evaluation/evaluate.py` docstrings; `*_strict_*`: the reference-pixel similarity alone, no ICP.", ""]  # fmt: skip
+             f"{summary['objects']} objects. Protocol: `polysense/model/evaluation/metrics.py` and `model/evaluation/evaluate.py` docstrings; `*_strict_*`: the reference-pixel similarity alone, no ICP" + (" (with `--oracle-poses`: view 0's given camera, nothing fitted)." if summary["config"].get("oracle_poses") else "."), ""]  # fmt: skip
     for title, key in (
         ("Per number of input views", "by_views"),
         ("Per material category", "by_category"),
