@@ -60,6 +60,11 @@ class OrbitPoseConfig:
     """Features are projected (1x1 convolution) to this width and unit-normalized before correlating."""
     radius_prior: float = 1.85
     """exp(radius head) multiplies this (the generator's mean camera radius, object units)."""
+    elevation_delta_bins: int = 0
+    """Bins of the pair head's elevation difference ``el_j - el_i`` over +-``elevation_delta_max_deg`` (0: no such
+    head). One image fixes its elevation to ~11 deg RMS, independently per view, and that alone keeps RRA@15
+    near 0.7 with exact azimuths; the pair's correspondences see the difference (:func:`combine_elevations`)."""
+    elevation_delta_max_deg: float = 50.0
 
     def __post_init__(self) -> None:
         if self.image_size % (1 << (len(self.channels) + 2)):
@@ -70,6 +75,14 @@ class OrbitPoseConfig:
     @property
     def azimuth_centres_rad(self) -> Tensor:
         return torch.arange(self.azimuth_bins, dtype=torch.float32) * (2 * math.pi / self.azimuth_bins)
+
+    @property
+    def elevation_delta_centres_rad(self) -> Tensor:
+        step = 2 * self.elevation_delta_max_deg / max(self.elevation_delta_bins, 1)
+        deg = -self.elevation_delta_max_deg + step * (
+            torch.arange(self.elevation_delta_bins, dtype=torch.float32) + 0.5
+        )
+        return torch.deg2rad(deg)
 
     @property
     def elevation_centres_rad(self) -> Tensor:
@@ -85,11 +98,13 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 @dataclasses.dataclass
 class OrbitPoseOutput:
     """Logits of one batch: ``elevation_logits`` [B, V, E], ``log_radius`` [B, V] (log of r / radius_prior),
-    ``azimuth_logits`` [B, V, A] (relative to view 0; row 0 is meaningless and set to zeros)."""
+    ``azimuth_logits`` [B, V, A] (relative to view 0; row 0 is meaningless and set to zeros),
+    ``elevation_delta_logits`` [B, V, D] (``el_v - el_0``, laid out as the azimuths; None without that head)."""
 
     elevation_logits: Tensor
     log_radius: Tensor
     azimuth_logits: Tensor
+    elevation_delta_logits: Tensor | None = None
 
 
 class OrbitPoseNet(nn.Module):
@@ -126,6 +141,10 @@ class OrbitPoseNet(nn.Module):
             nn.Linear(flat, hid), nn.GELU(),
         )  # fmt: skip
         self.azimuth = nn.Sequential(nn.Linear(3 * hid, hid), nn.GELU(), nn.Linear(hid, cfg.azimuth_bins))
+        d = cfg.elevation_delta_bins
+        self.elevation_delta = (
+            nn.Sequential(nn.Linear(3 * hid, hid), nn.GELU(), nn.Linear(hid, d)) if d else None
+        )  # fmt: skip
 
     def encode(self, rgb: Tensor) -> Tensor:
         """[N, 3, S, S] in [0, 1] -> features [N, C, S/4, S/4] (with the background-difference cue)."""
@@ -151,26 +170,33 @@ class OrbitPoseNet(nn.Module):
         def refs(x: Tensor) -> Tensor:  # the reference's [B, ...] for each of the V-1 other views
             return x[:, None].expand(-1, v - 1, *x.shape[1:]).flatten(0, 1)
 
-        az = self.pair_logits(
+        az, de = self.pair_logits(
             refs(f[:, 0]), refs(u[:, 0]), refs(u_ref_m), refs(g[:, 0]),
             f[:, 1:].flatten(0, 1), u[:, 1:].flatten(0, 1), g[:, 1:].flatten(0, 1),
-        ).view(b, v - 1, -1)  # fmt: skip
+        )  # fmt: skip
+        az = az.view(b, v - 1, -1)
         azimuth_logits = torch.cat([az.new_zeros(b, 1, az.shape[-1]), az], 1)
-        return OrbitPoseOutput(elevation_logits, log_radius, azimuth_logits)
+        if de is not None:
+            de = de.view(b, v - 1, -1)
+            de = torch.cat([de.new_zeros(b, 1, de.shape[-1]), de], 1)
+        return OrbitPoseOutput(elevation_logits, log_radius, azimuth_logits, de)
 
     def pair_logits(
         self, f_ref: Tensor, u_ref: Tensor, u_ref_m: Tensor, g_ref: Tensor, f: Tensor, u: Tensor, g: Tensor
-    ) -> Tensor:
-        """Azimuth logits [N, A] of N views (features f, correlation features u, view-head vectors g) relative
-        to N reference views (the same, and u_ref_m of the reference mirrored)."""
+    ) -> tuple[Tensor, Tensor | None]:
+        """Azimuth logits [N, A] and elevation-difference logits [N, D] (None without that head) of N views
+        (features f, correlation features u, view-head vectors g) relative to N reference views (the same, and
+        u_ref_m of the reference mirrored)."""
         r = self.cfg.correlation_radius
         corr = torch.cat([local_correlation(u, u_ref, r), local_correlation(u, u_ref_m, r)], 1)
         p = self.pair_head(torch.cat([corr, f, f_ref], 1))  # input: 2 x displacements + 2C channels
-        return self.azimuth(torch.cat([p, g_ref, g], -1))
+        h = torch.cat([p, g_ref, g], -1)
+        return self.azimuth(h), (self.elevation_delta(h) if self.elevation_delta is not None else None)
 
     def all_pair_logits(self, rgb: Tensor, mirror_average: bool = True) -> OrbitPoseOutput:
         """One object's views rgb [1, V, 3, S, S]: as :meth:`forward`, but ``azimuth_logits`` [V, V, A] holds the
-        azimuth of view j relative to view i at [i, j] for every ordered pair (the diagonal is zeros).
+        azimuth of view j relative to view i at [i, j] for every ordered pair (the diagonal is zeros), and
+        ``elevation_delta_logits`` [V, V, D] likewise (``el_j - el_i``).
 
         ``mirror_average``: also read the whole set mirrored left-right (every azimuth difference negates; the
         encoder has those features already, for the mirror correlation) and average the two readings' log
@@ -184,21 +210,33 @@ class OrbitPoseNet(nn.Module):
         off = (i != j).flatten()
         i, j = i.flatten()[off], j.flatten()[off]
 
-        def read(f: Tensor, u: Tensor, u_m: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            logits = torch.zeros(v * v, self.cfg.azimuth_bins, dtype=feats.dtype, device=feats.device)
-            if v > 1:
-                logits[off] = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j])
-            return self.elevation(g), self.radius(g).view(v), logits.view(v, v, -1)
+        nd = self.cfg.elevation_delta_bins
 
-        el, rad, az = read(feats[:v], unit[:v], unit[v:], g_all[:v])
-        if mirror_average:
-            el_m, rad_m, az_m = read(feats[v:], unit[v:], unit[:v], g_all[v:])
+        def read(f: Tensor, u: Tensor, u_m: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+            logits = torch.zeros(v * v, self.cfg.azimuth_bins, dtype=feats.dtype, device=feats.device)
+            de = torch.zeros(v * v, nd, dtype=feats.dtype, device=feats.device) if nd else None
+            if v > 1:
+                logits[off], de_off = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j])
+                if de is not None:
+                    de[off] = de_off
+            return (
+                self.elevation(g),
+                self.radius(g).view(v),
+                logits.view(v, v, -1),
+                (de.view(v, v, -1) if de is not None else None),
+            )
+
+        el, rad, az, de = read(feats[:v], unit[:v], unit[v:], g_all[:v])
+        if mirror_average:  # a mirror negates every azimuth difference and keeps every elevation
+            el_m, rad_m, az_m, de_m = read(feats[v:], unit[v:], unit[:v], g_all[v:])
             rev = torch.remainder(-torch.arange(self.cfg.azimuth_bins, device=az.device), self.cfg.azimuth_bins)
+            not_diag = (~torch.eye(v, dtype=torch.bool, device=az.device))[..., None]
             el = 0.5 * (el.log_softmax(-1) + el_m.log_softmax(-1))
-            az = 0.5 * (az.log_softmax(-1) + az_m.log_softmax(-1)[..., rev])
-            az = az * (~torch.eye(v, dtype=torch.bool, device=az.device))[..., None]  # the diagonal stays zeros
+            az = 0.5 * (az.log_softmax(-1) + az_m.log_softmax(-1)[..., rev]) * not_diag  # the diagonal stays zeros
+            if de is not None:
+                de = 0.5 * (de.log_softmax(-1) + de_m.log_softmax(-1)) * not_diag
             rad = 0.5 * (rad + rad_m)
-        return OrbitPoseOutput(el[None], rad[None], az)
+        return OrbitPoseOutput(el[None], rad[None], az, de)
 
 
 def local_correlation(a: Tensor, b: Tensor, radius: tuple[int, int]) -> Tensor:
@@ -257,14 +295,84 @@ class OrbitAngles:
     azimuth_confidence: Tensor
 
 
+def _moments(logits: Tensor, centres: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and variance [...] of the distribution over ordered bins (a bin's width^2 / 12 added)."""
+    p = logits.double().softmax(-1)
+    c = centres.double().to(p.device)
+    mean = (p * c).sum(-1)
+    var = (p * (c - mean[..., None]) ** 2).sum(-1) + (c[1] - c[0]) ** 2 / 12
+    return mean, var
+
+
+def combine_elevations(
+    elevation_logits: Tensor, delta_logits: Tensor, cfg: OrbitPoseConfig, pairs: Tensor | None = None
+) -> Tensor:
+    """Elevations [V] (rad) of one object's views from each view's own reading and the pair readings of
+    their differences: the least-squares solution of e_v ~ mean_v (weight 1 / var_v) and e_j - e_i ~ d_ij
+    (weight 1 / var_ij) for the ordered pairs ``pairs`` [V, V] bool (default: all off the diagonal), each
+    distribution summarized by its mean and variance (:func:`combine_elevations_reference` is the twin).
+
+    elevation_logits [V, E]; delta_logits [V, V, D] (``el_j - el_i`` at [i, j])."""
+    v = elevation_logits.shape[0]
+    mu, var = _moments(elevation_logits, cfg.elevation_centres_rad)
+    d, dvar = _moments(delta_logits, cfg.elevation_delta_centres_rad)
+    if pairs is None:
+        pairs = ~torch.eye(v, dtype=torch.bool, device=mu.device)
+    w = torch.where(pairs, 1.0 / dvar, torch.zeros_like(dvar))  # [V, V], (i, j): e_j - e_i ~ d_ij
+    lap = torch.diag(w.sum(0) + w.sum(1)) - w - w.T
+    a = torch.diag(1.0 / var) + lap
+    b = mu / var + (w * d).sum(0) - (w * d).sum(1)
+    return torch.linalg.solve(a, b).to(elevation_logits.dtype)
+
+
+def combine_elevations_reference(
+    elevation_logits: Tensor, delta_logits: Tensor, cfg: OrbitPoseConfig, pairs: Tensor | None = None
+) -> Tensor:
+    """Slow twin of :func:`combine_elevations`: one weighted residual row per reading, solved by numpy lstsq."""
+    import numpy as np
+
+    v = elevation_logits.shape[0]
+    mu, var = _moments(elevation_logits, cfg.elevation_centres_rad)
+    d, dvar = _moments(delta_logits, cfg.elevation_delta_centres_rad)
+    rows, rhs = [], []
+    for k in range(v):
+        r = np.zeros(v)
+        r[k] = 1.0 / math.sqrt(float(var[k]))
+        rows.append(r)
+        rhs.append(float(mu[k]) / math.sqrt(float(var[k])))
+    for i in range(v):
+        for j in range(v):
+            if i == j or (pairs is not None and not bool(pairs[i, j])):
+                continue
+            r = np.zeros(v)
+            s = 1.0 / math.sqrt(float(dvar[i, j]))
+            r[j], r[i] = s, -s
+            rows.append(r)
+            rhs.append(float(d[i, j]) * s)
+    sol = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+    return torch.from_numpy(sol).to(elevation_logits.dtype)
+
+
 def decode(out: OrbitPoseOutput, cfg: OrbitPoseConfig) -> OrbitAngles:
-    """Logits -> angles: the refined mode of each distribution, the radius from its regression."""
+    """Logits -> angles: the refined mode of each distribution, the radius from its regression; with an
+    elevation-difference head, the elevations of each object's views combined with their pair readings with
+    view 0 (:func:`combine_elevations`)."""
     el_prob = out.elevation_logits.softmax(-1)
     el_c = cfg.elevation_centres_rad.to(el_prob.device)
     top = el_prob.argmax(-1, keepdim=True)
     idx = torch.cat([(top - 1).clamp(min=0), top, (top + 1).clamp(max=cfg.elevation_bins - 1)], -1)
     w = el_prob.gather(-1, idx)
     elevation = (w * el_c[idx]).sum(-1) / w.sum(-1)
+    if out.elevation_delta_logits is not None and elevation.shape[1] > 1:
+        v = elevation.shape[1]
+        star = torch.zeros(v, v, dtype=torch.bool, device=elevation.device)
+        star[0, 1:] = True
+        elevation = torch.stack(
+            [
+                combine_elevations(el, de[None].expand(v, -1, -1), cfg, star)
+                for el, de in zip(out.elevation_logits, out.elevation_delta_logits)
+            ]
+        )
     az_prob = out.azimuth_logits.softmax(-1)
     azimuth = circular_mode(az_prob, cfg.azimuth_centres_rad)
     conf = window_confidence(az_prob)
@@ -337,7 +445,9 @@ def synchronize_exhaustive(logp: Tensor) -> Tensor:
 def decode_synchronized(out: OrbitPoseOutput, cfg: OrbitPoseConfig) -> OrbitAngles:
     """Angles of one object from :meth:`OrbitPoseNet.all_pair_logits`: azimuths from :func:`synchronize` (bin
     centres refined by the conditional distribution's circular mean around the bin), elevation and radius as
-    :func:`decode` reads them; the confidence is the conditional mass within one bin of the chosen one."""
+    :func:`decode` reads them (with an elevation-difference head, the elevations combined with every pair's
+    difference reading, :func:`combine_elevations`); the confidence is the conditional mass within one bin of
+    the chosen one."""
     v = out.log_radius.shape[1]
     single = decode(
         OrbitPoseOutput(out.elevation_logits, out.log_radius, out.elevation_logits.new_zeros(1, v, cfg.azimuth_bins)),
@@ -345,6 +455,8 @@ def decode_synchronized(out: OrbitPoseOutput, cfg: OrbitPoseConfig) -> OrbitAngl
     )
     if v == 1:
         return single
+    if out.elevation_delta_logits is not None:
+        single.elevation_rad = combine_elevations(out.elevation_logits[0], out.elevation_delta_logits, cfg)[None]
     _, cond = synchronize(out.azimuth_logits.log_softmax(-1))
     azimuth = circular_mode(cond, cfg.azimuth_centres_rad)
     conf = window_confidence(cond)

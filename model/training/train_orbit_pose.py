@@ -55,6 +55,8 @@ class OrbitPoseTrainConfig:
     warmup: int = 200
     azimuth_sigma_deg: float = 10.0
     elevation_sigma_deg: float = 4.0
+    elevation_delta_sigma_deg: float = 3.0
+    """Soft labels of the pair elevation difference (with ``--model.elevation-delta-bins`` > 0)."""
     radius_weight: float = 1.0
     val_objects: int = 256
     val_every: int = 1000
@@ -62,6 +64,9 @@ class OrbitPoseTrainConfig:
     seed: int = 0
     threads: int = 2
     model: OrbitPoseConfig = OrbitPoseConfig()
+    init_from: str = ""
+    """A second stage: start from these weights (e.g. runs/orbit_pose/orbit_pose.safetensors) with a fresh
+    optimizer and learning-rate schedule. Ignored when ``run_dir`` already holds a run to resume."""
 
 
 # --- packing -------------------------------------------------------------------------------------------
@@ -160,7 +165,15 @@ def loss_terms(out, target: torch.Tensor, cfg: OrbitPoseTrainConfig) -> dict[str
     az = -(az_t * F.log_softmax(out.azimuth_logits[:, 1:], -1)).sum(-1).mean()
     el = -(el_t * F.log_softmax(out.elevation_logits, -1)).sum(-1).mean()
     rad = (out.log_radius - torch.log(target[..., 2] / m.radius_prior)).abs().mean()
-    return {"azimuth": az, "elevation": el, "radius": rad}
+    terms = {"azimuth": az, "elevation": el, "radius": rad}
+    if out.elevation_delta_logits is not None:
+        de_t = linear_soft_labels(
+            target[:, 1:, 1] - target[:, :1, 1],
+            m.elevation_delta_centres_rad,
+            math.radians(cfg.elevation_delta_sigma_deg),
+        )
+        terms["elevation_delta"] = -(de_t * F.log_softmax(out.elevation_delta_logits[:, 1:], -1)).sum(-1).mean()
+    return terms
 
 
 @torch.no_grad()
@@ -218,6 +231,17 @@ def train(cfg: OrbitPoseTrainConfig) -> dict:
         step = int(load_optimizer(state_path, opt).get("step", 0))
         curve = json.loads((run / "curve.json").read_text()) if (run / "curve.json").is_file() else []
         print(f"resumed at step {step}")
+    elif cfg.init_from:
+        try:
+            missing, unexpected = net.load_state_dict(read_safetensors(Path(cfg.init_from)), strict=False)
+        except RuntimeError as exc:  # a tensor of another shape
+            raise InputError(f"{cfg.init_from}: weights do not fit this config ({exc})") from None
+        new_heads = ("elevation_delta.",)  # heads this config adds to the weights it starts from
+        if unexpected or any(not k.startswith(new_heads) for k in missing):
+            raise InputError(
+                f"{cfg.init_from}: weights do not fit this config (missing {missing}, unexpected {unexpected})"
+            )
+        print(f"started from {cfg.init_from}" + (f" (new: {', '.join(missing)})" if missing else ""))
     rng = np.random.default_rng([cfg.seed, step])
     t0, seen, acc = time.perf_counter(), 0, {}
     while step < cfg.steps:
@@ -228,6 +252,7 @@ def train(cfg: OrbitPoseTrainConfig) -> dict:
         rgb, tgt = make_batch(pack["rgba"][idx], pack["angles"][idx], rng, views)
         terms = loss_terms(net(rgb), tgt, cfg)
         loss = terms["azimuth"] + terms["elevation"] + cfg.radius_weight * terms["radius"]
+        loss = loss + terms.get("elevation_delta", 0.0)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from polysense.core import frames
+from polysense.core.errors import InputError
 from polysense.model.orbit_pose import (
     OrbitAngles,
     OrbitPoseConfig,
@@ -166,6 +167,47 @@ def test_mirrored_batches_negate_the_relative_azimuth():
     torch.testing.assert_close(t_mirror[..., 1:], t_plain[..., 1:])
 
 
+def test_combined_elevations_match_the_least_squares_twin_and_use_the_pair_readings():
+    from polysense.model.orbit_pose import combine_elevations, combine_elevations_reference
+
+    cfg = OrbitPoseConfig(elevation_delta_bins=20)
+    g = torch.Generator().manual_seed(1)
+    el, de = torch.randn(5, cfg.elevation_bins, generator=g) * 3, torch.randn(5, 5, 20, generator=g) * 3
+    star = torch.zeros(5, 5, dtype=torch.bool)
+    star[0, 1:] = True
+    for pairs in (None, star):
+        torch.testing.assert_close(
+            combine_elevations(el, de, cfg, pairs), combine_elevations_reference(el, de, cfg, pairs).float()
+        )
+    # sharp, consistent pair readings of the true differences pull noisy per-view readings onto the truth
+    truth = torch.deg2rad(torch.tensor([5.0, 20.0, -5.0, 30.0]))
+    el_c, de_c = cfg.elevation_centres_rad, cfg.elevation_delta_centres_rad
+    vague = torch.stack([-((el_c - t - 0.1 * (-1) ** k) ** 2) / (2 * 0.3**2) for k, t in enumerate(truth)])
+    sharp = -((de_c - (truth[None, :] - truth[:, None])[..., None]) ** 2) / (2 * math.radians(2.0) ** 2)
+    alone = (vague.softmax(-1) * el_c).sum(-1)
+    both = combine_elevations(vague, sharp, cfg)
+    spread = lambda e: float(((e - truth) - (e - truth).mean()).abs().max())  # noqa: E731
+    assert spread(both) < 0.25 * spread(alone)  # the differences come from the pairs
+    assert float((both - truth).mean().abs()) < 0.05  # the common level from the views' own readings
+
+
+def test_the_elevation_difference_head_reads_pairs_and_survives_the_mirror_average():
+    torch.manual_seed(0)
+    net = OrbitPoseNet(OrbitPoseConfig(elevation_delta_bins=20)).eval()
+    rgb = torch.rand(1, 4, 3, 64, 64)
+    with torch.no_grad():
+        a, b = net(rgb), net.all_pair_logits(rgb, mirror_average=False)
+        m, mm = net.all_pair_logits(rgb), net.all_pair_logits(rgb.flip(-1))
+    assert a.elevation_delta_logits.shape == (1, 4, 20)
+    torch.testing.assert_close(b.elevation_delta_logits[0, 1:], a.elevation_delta_logits[0, 1:], atol=1e-5, rtol=0)
+    torch.testing.assert_close(mm.elevation_delta_logits, m.elevation_delta_logits, atol=1e-5, rtol=0)  # kept
+    from polysense.model.orbit_pose import decode, decode_synchronized
+
+    assert decode(a, net.cfg).elevation_rad.shape == (1, 4)
+    assert torch.isfinite(decode_synchronized(m, net.cfg).elevation_rad).all()
+    assert OrbitPoseNet().elevation_delta is None  # the shipped layout has no such head
+
+
 def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
     """Packing reads the generator's on-disk format (targets equal the cameras' angles); a short run lowers
     its loss, writes weights + optimizer state, and a restart with more steps resumes from them."""
@@ -194,6 +236,14 @@ def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
     assert "val_rra15" in summary and 0.0 <= summary["val_rra15"] <= 1.0
     resumed = top.train(dataclasses.replace(cfg, steps=45))
     assert resumed["step"] == 45
+    # a second stage starts from those weights with a head they lack (a fresh optimizer, its own run folder)
+    stage2 = dataclasses.replace(
+        cfg, run_dir=str(tmp_path / "run2"), steps=15, init_from=str(tmp_path / "run" / "orbit_pose.safetensors"),
+        model=dataclasses.replace(small, elevation_delta_bins=8),
+    )  # fmt: skip
+    assert "elevation_delta" in top.train(stage2)
+    with pytest.raises(InputError, match="do not fit"):  # weights of another layout are refused, named
+        top.train(dataclasses.replace(stage2, run_dir=str(tmp_path / "run3"), model=OrbitPoseConfig()))
     from polysense.model.evaluation import orbit_pose_eval
 
     ev = orbit_pose_eval.evaluate(
