@@ -5,7 +5,8 @@ input size, plus each view's azimuth / elevation / radius read from ``world_from
 so a step costs only the network. A step draws ``batch`` train-split objects, a random order of all their
 views (the first is the reference), one random background colour per object and, for half the objects, a
 left-right mirror of every view (which negates every relative azimuth). Loss: cross-entropy against Gaussian
-soft labels over the azimuth and elevation bins, plus L1 on the log radius. Validation: the held-out split
+soft labels over the azimuth and elevation bins (and, with ``--model.elevation-delta-bins``, over the pair
+elevation-difference bins), plus L1 on the log radius. ``--init-from`` starts a second stage from given weights. Validation: the held-out split
 (``model/training/data.split_of``) over a grey background in stored view order, scored by
 ``metrics.camera_errors`` (RRA@15 over all view pairs, as ``polysense eval`` reports it).
 
