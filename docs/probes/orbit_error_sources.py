@@ -2,7 +2,8 @@
 radii)? For each object of a dataset folder, the first N views of ``polysense eval``'s view order (seed 0)
 are read as ``polysense reconstruct`` reads them (every pair, mirror-averaged, synchronized); RRA@15 over all
 view pairs is then computed with the predicted angles, with the true elevation and radius in place of the
-predicted ones (azimuth errors alone), and with the true azimuths (elevation and radius errors alone).
+predicted ones (azimuth errors alone), and with the true azimuths (elevation and radius errors alone); and
+the elevation error's RMS, split into a per-object bias and the part independent from view to view.
 
     python docs/probes/orbit_error_sources.py data/test6 [N=4] [WEIGHTS=model/checkpoints/orbit_pose.safetensors]
 """
@@ -32,6 +33,7 @@ def main() -> None:
     net = load_orbit_pose(sys.argv[3] if len(sys.argv) > 3 else ORBIT_POSE_CHECKPOINT)
     pack = pack_root(Path(sys.argv[1]), net.cfg.image_size)
     rows: dict[str, list[float]] = {"predicted": [], "true elevation + radius": [], "true azimuth": []}
+    el_err = []
     for rgba, angles, uid in zip(pack["rgba"], pack["angles"], pack["uid"]):
         sel = view_order(str(uid), len(rgba), 0)[:n]
         rgb, tgt = make_batch(rgba[None, sel], angles[None, sel], None, n)
@@ -41,6 +43,7 @@ def main() -> None:
         one = torch.ones_like(t_az)
         gt = cam0_from_cam_from_orbit(OrbitAngles(t_az, t_el, t_r, one))
         p_az, p_el, p_r = p.azimuth_rad.double(), p.elevation_rad.double(), p.radius.double()
+        el_err.append(np.degrees((p_el - t_el).numpy()[0]))
         for name, (az, el, r) in {
             "predicted": (p_az, p_el, p_r),
             "true elevation + radius": (p_az, t_el, t_r),
@@ -53,6 +56,12 @@ def main() -> None:
     print("|---|---:|")
     for name, hits in rows.items():
         print(f"| {name} | {np.mean(hits):.3f} |")
+    e = np.array(el_err)
+    bias = e.mean(1, keepdims=True)
+    print(
+        f"elevation error RMS {np.sqrt((e**2).mean()):.1f} deg: per-object bias {np.sqrt((bias**2).mean()):.1f} deg, "
+        f"independent per view {np.sqrt(((e - bias) ** 2).mean()):.1f} deg"
+    )
 
 
 if __name__ == "__main__":
