@@ -97,11 +97,29 @@ def _to_trimesh(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
         rgba = np.concatenate([np.clip(colors, 0, 1), np.ones((len(colors), 1))], 1)
         vc = np.round(rgba * 255).astype(np.uint8)
     mesh = trimesh.Trimesh(verts, faces, vertex_colors=vc, process=True)
-    if keep_largest and len(mesh.faces) > 0:
-        parts = mesh.split(only_watertight=False)
-        if len(parts) > 1:
-            mesh = max(parts, key=lambda m: len(m.faces))
-    return mesh
+    return largest_component(mesh) if keep_largest and len(mesh.faces) > 0 else mesh
+
+
+def largest_component(mesh):
+    """The connected part (faces joined by shared edges) with the most faces, its one-triangle and one-quad holes
+    filled as ``trimesh.Trimesh.split`` fills them; the mesh itself when it is in one piece. Only that part is
+    built: ``split`` builds and repairs every part, 0.5 s of a 0.65 s mesh for the ~80 fragments the TSDF of a
+    predicted depth map leaves (``bench/bench_model.py``). Slow twin: :func:`largest_component_reference`."""
+    from trimesh import graph
+
+    parts = graph.connected_components(
+        edges=mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1, engine="scipy"
+    )
+    if len(parts) <= 1:
+        return mesh
+    biggest = parts[int(np.argmax([len(p) for p in parts]))]
+    return mesh.submesh([biggest], only_watertight=False, repair=True)[0]
+
+
+def largest_component_reference(mesh):
+    """Slow twin of :func:`largest_component`: every part split off and repaired, the one with most faces kept."""
+    parts = mesh.split(only_watertight=False)
+    return max(parts, key=lambda m: len(m.faces)) if len(parts) > 1 else mesh
 
 
 class TSDFVolume:

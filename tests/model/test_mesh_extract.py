@@ -14,6 +14,9 @@ from polysense.model.reconstruction.mesh_extract import (
     MeshConfig,
     TSDFVolume,
     extract_mesh,
+    foreground_points_cam0,
+    largest_component,
+    largest_component_reference,
     write_mesh,
 )
 
@@ -118,3 +121,30 @@ def test_completion_gaussians_give_the_unseen_side_a_surface(scene):
     assert both["precision@0.05"] > 0.9 and both["fscore@0.05"] > front["fscore@0.05"] + 0.15
     none = _scores(extract_mesh(*one, MeshConfig(resolution=48, completion_azimuths=0), completion=g), gt)
     assert none["recall@0.05"] == pytest.approx(front["recall@0.05"], abs=0.02)  # 0 disables the virtual views
+
+
+def test_largest_component_equals_its_split_twin(scene):
+    """The fast largest part (only it built) equals trimesh's split-everything twin on a TSDF mesh of noisy depth
+    (many fragments) and on parts whose largest has a one-triangle hole (filled by both)."""
+    import trimesh
+
+    _, v, _ = scene
+    rng = np.random.default_rng(3)
+    noisy = v.depth_z * (1 + 0.04 * rng.standard_normal(v.depth_z.shape))
+    pts = foreground_points_cam0(v.depth_z, v.K_px, v.cam0_from_cam, v.foreground)
+    vol = TSDFVolume.from_points(pts, MeshConfig(resolution=48, keep_largest_component=False))
+    for i in range(4):
+        vol.integrate(noisy[i], v.K_px[i], v.cam0_from_cam[i], v.foreground[i], v.colors_rgb[i])
+    fragments = vol.extract()
+    holed = trimesh.creation.icosphere(3)
+    holed.update_faces(np.arange(len(holed.faces)) != 7)
+    parts = trimesh.util.concatenate([holed, trimesh.creation.box().apply_translation([3, 0, 0])])
+    for mesh in (fragments, parts):
+        assert len(mesh.split(only_watertight=False)) > 1
+        fast, slow = largest_component(mesh), largest_component_reference(mesh)
+        assert len(fast.faces) == len(slow.faces) and len(fast.faces) < len(mesh.faces)
+        np.testing.assert_allclose(np.sort(fast.vertices, 0), np.sort(slow.vertices, 0))
+        np.testing.assert_array_equal(fast.visual.vertex_colors, slow.visual.vertex_colors)
+    assert largest_component(parts).is_watertight  # the hole was filled
+    one = trimesh.creation.box()
+    assert largest_component(one) is one
