@@ -109,7 +109,7 @@ def write_report(result: dict, out_md: Path) -> None:
         f"Regenerate with `polysense bench counts` (or `python -m polysense.bench.bench_counts`) (Cycles renders at {result['resolution']}², "
         f"checkpoint {result['checkpoint']}, reference view: {result.get('reference', 'consensus')}). Merged = what `polysense reconstruct` writes; pixel-aligned = "
         "one Gaussian per pixel per view before carving and merging. The last row gives the reconstructor the "
-        "ground-truth relative poses instead of registering the views (silhouette carving, no consistency filter).",
+        "ground-truth relative poses (hull fusion of the views, model/reconstruction/hull_fusion.py).",
         "",
         "| input | "
         + " | ".join(f"{n} merged" for n in rows)

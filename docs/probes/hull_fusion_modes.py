@@ -1,5 +1,6 @@
 """Known-pose fusion, measured: silhouette carving (the previous rule) against the hull fusion modes, beside a
-visual hull of the ground-truth masks sampled the same way.
+visual hull of the ground-truth masks sampled the same way. The carving row needs a tree from before note 0020
+(commit 73964f0 or earlier), where ``ReconstructConfig.fuse_into_hull`` still existed.
 
     .venv/bin/python docs/probes/hull_fusion_modes.py data/eval [--objects 27] [--views 1 2 4 8]
 

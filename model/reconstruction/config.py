@@ -48,15 +48,6 @@ class ReconstructConfig:
     """Orbit-pose weights (model/orbit_pose.py; .safetensors + .json) that give the pose-free views' cameras
     (``cameras.json``; the views are still not placed: placing them by these cameras lost strict F@0.05 on
     data/eval, docs/eval_test6/PROTOCOL.md); None: the shipped ``model/checkpoints/orbit_pose.safetensors``."""
-    carve_dilate_px: int | None = 2
-    """Multi-view silhouette carving before merging, with given poses only (model/reconstruction/silhouette.py):
-    Gaussians that project onto the predicted background of another view, its mask grown by this many pixels,
-    are dropped. None disables it. With
-    ground-truth poses it raised F@0.05 at 8 views from 0.614 (no carving) to 0.710 (data/eval,
-    docs/fusion_sweep.sh). Used only when ``fuse_into_hull`` is off."""
-    fuse_into_hull: bool = True
-    """With given poses and two or more views, move each view's point map into the visual hull of the other
-    views' predicted masks (``hull_fusion``) instead of carving by it; False restores the silhouette carving."""
     outputs: tuple[OutputKind, ...] = OUTPUT_KINDS
     """Files :func:`reconstruct_files` writes: any of gaussians (gaussians.ply), mesh (mesh.glb / mesh.ply),
     cameras (cameras.json); report.json always."""
@@ -70,7 +61,8 @@ class ReconstructConfig:
     reference_view: ReferenceConfig = ReferenceConfig()
     """Reference-view choice settings (model/reconstruction/reference_view.py)."""
     hull_fusion: HullFusionConfig = HullFusionConfig()
-    """Hull fusion settings (model/reconstruction/hull_fusion.py; used when ``fuse_into_hull``)."""
+    """Hull fusion settings (model/reconstruction/hull_fusion.py): with given poses and two or more views, each view's
+    point map is moved into the visual hull of the other views' predicted masks."""
     mesh: MeshConfig = MeshConfig()
     """TSDF mesh settings (model/reconstruction/mesh_extract.py); ``mesh.watertight`` closes the mesh."""
 
@@ -91,8 +83,6 @@ class ReconstructConfig:
             bad.append(f"pose_scale must be 'auto' or a positive number, got {self.pose_scale!r}")
         if self.max_gaussians is not None and self.max_gaussians < 1:
             bad.append(f"max_gaussians must be positive or None, got {self.max_gaussians}")
-        if self.carve_dilate_px is not None and self.carve_dilate_px < 0:
-            bad.append(f"carve_dilate_px must be >= 0 or None, got {self.carve_dilate_px}")
         if bad:
             raise ValueError("ReconstructConfig: " + "; ".join(bad))
 

@@ -47,7 +47,7 @@ from polysense.model.reconstruction.views import SENSOR_INPUTS, ImageInput, Prep
 
 Progress = Callable[[str, float], None]
 UNMERGED_MIN_OPACITY = 0.02
-_MIN_CARVE_PIXELS = 10
+_MIN_VOTING_PIXELS = 10
 
 
 class Reconstructor:
@@ -296,7 +296,7 @@ class Reconstructor:
             info = [{"view": i, "method": "reference" if i == 0 else "not placed", "trusted": i == 0} for i in range(v)]
         trusted = _trusted(info, v)
 
-        fuse = cam0_from_cam is not None and v > 1 and self.config.fuse_into_hull
+        fuse = cam0_from_cam is not None and v > 1
         if fuse:
             t0 = time.perf_counter()
             out, hull_keep = self._fuse_into_hull(out)
@@ -307,14 +307,12 @@ class Reconstructor:
         timings["pixel_set"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         given = cam0_from_cam is not None
-        usable = pixel_set if trusted.all() else _trusted_only(pixel_set, trusted)  # unplaced views add nothing
         if fuse:
-            carved = pixel_set.index(hull_keep)
-        else:
-            carving = v > 1 and self.config.carve_dilate_px is not None and given
-            carved = self._carve(usable, out, trusted) if carving else usable
+            kept = pixel_set.index(hull_keep)
+        else:  # one view, or pose-free: unplaced views add nothing
+            kept = pixel_set if trusted.all() else _trusted_only(pixel_set, trusted)
         timings["carve"] = time.perf_counter() - t0
-        gaussians, merged = self._merge(carved, progress, timings)
+        gaussians, merged = self._merge(kept, progress, timings)
         result = self._result(out, views, trusted, gaussians, pixel_set, merged, timings, given)
         return result, info
 
@@ -438,7 +436,7 @@ class Reconstructor:
         predicted mask do not vote)."""
         v, H, W = out.points_own.shape[1:4]
         fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
-        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)
+        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_VOTING_PIXELS)
         slot = np.full(v, -1)
         slot[views] = np.arange(len(views))
         src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
@@ -453,29 +451,6 @@ class Reconstructor:
         r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
         fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
         return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
-
-    def _carve(self, g: GaussianSet, out: ReconOutput, trusted: np.ndarray) -> GaussianSet:
-        """Drop untrusted views' Gaussians, then everything outside a trusted view's (grown) silhouette (views
-        with an almost empty predicted mask, e.g. a black image, do not vote)."""
-        from polysense.model.reconstruction.silhouette import silhouette_keep
-
-        v = out.points_own.shape[1]
-        view = g.view_index.cpu().numpy()
-        keep = (view < 0) | trusted[np.clip(view, 0, v - 1)]
-        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
-        votes = trusted & (fg_all.reshape(v, -1).sum(1) >= _MIN_CARVE_PIXELS)  # an empty mask would erase everything
-        views = np.flatnonzero(votes)
-        fg = fg_all[views]
-        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
-        K = model_intrinsics(out)[views]
-        src = np.full(len(view), -2)  # index into `views` (-1: queries, -2: a dropped view)
-        for j, vi in enumerate(views):
-            src[view == vi] = j
-        src[view < 0] = -1
-        keep &= silhouette_keep(
-            g.means.double().cpu().numpy(), T, K, fg, src, dilate_px=int(self.config.carve_dilate_px)
-        )
-        return g.index(torch.from_numpy(keep))
 
     def _merge(self, pixel_set: GaussianSet, progress: Progress, timings: dict[str, float]) -> tuple[GaussianSet, bool]:
         """Prune + merge (``timings["merge"]``); with merging off or unavailable, the pruned pixel-aligned set."""

@@ -7,9 +7,8 @@ background in some view is either a floater or sits in a misplaced view. Users:
   silhouette and vice versa (model/reconstruction/known_poses.py fits the unit of given poses with it): a cue
   that needs no surface overlap between the views;
 * :mod:`polysense.model.reconstruction.hull_fusion` searches each pixel ray for its interval inside the other
-  views' silhouettes;
-* :func:`silhouette_keep` is the multi-view carving step before merging: Gaussians outside the (slightly
-  dilated) silhouette of any view are dropped, so every added view can only tighten the shape.
+  views' silhouettes (it replaced release 0.1's carving of the Gaussians by the grown silhouettes, measured lower:
+  docs/notes/0020-placement-tolerance-and-the-carving-removal.md).
 
 Conventions: per view ``cam0_from_cam`` [V,4,4] (OpenCV axes), pinhole ``K_px`` [V,3,3] at the mask's pixel
 grid, masks ``fg`` [V,H,W] bool. A point projects to pixel ``(floor(u), floor(v))`` with
@@ -94,30 +93,6 @@ def dilate_masks(fg: np.ndarray, pixels: int) -> np.ndarray:
         return fg.astype(bool)
     st = np.ones((2 * pixels + 1, 2 * pixels + 1), bool)
     return np.stack([ndimage.binary_dilation(m, structure=st) for m in fg.astype(bool)])
-
-
-def silhouette_keep(
-    points_cam0: np.ndarray,
-    cam0_from_cam: np.ndarray,
-    K_px: np.ndarray,
-    fg: np.ndarray,
-    source_view: np.ndarray,
-    dilate_px: int = 2,
-    max_outside_views: int = 0,
-) -> np.ndarray:
-    """Bool [N]: keep the points inside the dilated silhouettes of all views but their own.
-
-    ``source_view`` [N] is each point's view (-1 for query Gaussians, which are tested against every view);
-    a point may fall outside at most ``max_outside_views`` other views (0: strict visual-hull carving).
-    """
-    if len(fg) == 0:  # no view votes
-        return np.ones(len(points_cam0), bool)
-    grown = dilate_masks(fg, dilate_px)
-    outside = np.zeros(len(points_cam0), np.int64)
-    for k in range(len(grown)):
-        inside = inside_silhouette(points_cam0, cam0_from_cam[k], K_px[k], grown[k])
-        outside += (~inside) & (source_view != k)
-    return outside <= max_outside_views
 
 
 def silhouette_cost(

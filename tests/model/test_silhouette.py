@@ -46,20 +46,18 @@ def test_inside_silhouette_matches_reference_twin(rng):
     )
 
 
-def test_carving_keeps_the_surface_and_drops_a_floater():
+def test_the_surface_is_inside_every_silhouette_and_a_floater_is_not():
     mesh = _asymmetric_mesh()
     views = [_view(mesh, az) for az in (0.0, 70.0, 160.0, 250.0)]
     cam0_from_world = views[0][0].cam_from_world
     surf = frames.transform_points(cam0_from_world, mesh.sample(2000, seed=1))
     floater = frames.transform_points(cam0_from_world, np.array([[0.0, 0.0, 0.6], [0.45, -0.4, 0.0]]))
     T = frames.ref_from_cam(views[0][0].world_from_cam, np.stack([c.world_from_cam for c, _, _ in views]))
-    fg = np.stack([m for _, _, m in views])
-    K = np.stack([_K()] * len(views))
-    keep = sil.silhouette_keep(np.concatenate([surf, floater]), T, K, fg, np.full(len(surf) + 2, -1), dilate_px=1)
-    assert keep[: len(surf)].mean() > 0.99
-    assert not keep[len(surf) :].any()
-    # a point may sit outside its own view's silhouette (it is its own pixel): only the others vote
-    assert sil.silhouette_keep(floater[:1], T[:1], K[:1], fg[:1], np.array([0]), dilate_px=0).all()
+    fg = sil.dilate_masks(np.stack([m for _, _, m in views]), 1)
+    inside = np.stack([sil.inside_silhouette(np.concatenate([surf, floater]), T[k], _K(), fg[k]) for k in range(4)])
+    assert inside[:, : len(surf)].all(0).mean() > 0.99
+    assert not inside[:, len(surf) :].all(0).any()
+    assert (sil.dilate_masks(fg, 0) == fg).all() and sil.dilate_masks(fg, 2).sum() > fg.sum()
 
 
 def test_inside_silhouette_many_matches_one_pose_at_a_time(rng):
