@@ -12,10 +12,13 @@ silhouette rim and tightens with every added view. Fusion keeps the better of th
 * ``max``: distance = max(predicted, entry); only the near bound.
 * ``blend`` (default): entry + w (clip - entry) with w = min(1, ``blend_views`` / (V - 1)) for V voting views:
   the hull tightens with views, so the network's relief counts less the more silhouettes bound the ray
-  (``clip`` at 2 and 3 views, two thirds of the way to ``clip`` at 4, 0.29 at 8).
+  (``clip`` at 2 views, half way at 3, a third at 4, 0.14 at 8).
 
-The masks can be taken at ``mask_upsample`` x the network's resolution (its foreground probability resampled
-bilinearly, then thresholded), which places the silhouette rims to a fraction of a network pixel.
+The masks are taken at ``mask_upsample`` x the network's resolution (its foreground probability resampled
+bilinearly, then thresholded), which places the silhouette rims to a fraction of a network pixel. The defaults
+(``blend_views`` 1, ``mask_upsample`` 2; note 0020) against the earlier 2 and 1, on data/eval with ground-truth
+poses, strict F@0.05 at 2 / 4 / 8 views +0.006 / +0.002 / +0.003, F@0.02 +0.004 / +0.008 / +0.033 (± 0.011 at 8);
+``blend_views`` 1 alone gives +0.024 of the 8-view F@0.02.
 
 A Gaussian whose ray never enters the hull is dropped, as is a query Gaussian outside it. Chosen on data/eval
 with ground-truth poses (``docs/probes/hull_fusion_modes.py``; 27 objects for the first three rows, the first 9
@@ -48,9 +51,9 @@ class HullFusionConfig:
 
     mode: FusionMode = "blend"
     """clip: clip(predicted, entry, exit); entry: the hull surface; max: max(predicted, entry); blend: see above."""
-    blend_views: float = 2.0
+    blend_views: float = 1.0
     """``blend``: the weight of the network's distance is min(1, blend_views / (V - 1))."""
-    mask_upsample: int = 1
+    mask_upsample: int = 2
     """Masks at this multiple of the network's resolution (:func:`fusion_masks`)."""
     samples: int = 48
     """Samples per ray between ``near_frac`` and ``far_frac`` x the predicted distance (then bisection)."""

@@ -103,8 +103,8 @@ def _to_trimesh(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
 def largest_component(mesh):
     """The connected part (faces joined by shared edges) with the most faces, its one-triangle and one-quad holes
     filled as ``trimesh.Trimesh.split`` fills them; the mesh itself when it is in one piece. Only that part is
-    built: ``split`` builds and repairs every part, 0.5 s of a 0.65 s mesh for the ~80 fragments the TSDF of a
-    predicted depth map leaves (``bench/bench_model.py``). Slow twin: :func:`largest_component_reference`."""
+    built: ``split`` builds and repairs every part of the dozens the TSDF of a predicted depth map leaves (the 4-view
+    mesh 0.569 -> 0.242 s in ``bench/bench_model.py``, docs/notes/0020). Slow twin: :func:`largest_component_reference`."""
     from trimesh import graph
 
     parts = graph.connected_components(

@@ -111,5 +111,5 @@ def test_blend_is_clip_at_two_views_and_leans_to_the_hull_with_more():
     blend, entry, clip = (
         hf.fuse_into_hull(means, src, T, K, fg, hf.HullFusionConfig(mode=m))[0] for m in ("blend", "entry", "clip")
     )
-    w = 2.0 / 7  # blend_views / (V - 1)
+    w = hf.HullFusionConfig().blend_views / 7  # blend_views / (V - 1)
     np.testing.assert_allclose(blend, entry + w * (clip - entry), atol=1e-9)
