@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
+from known_poses_orbit_noise import turned_on_orbit
 
 import polysense.model.reconstruction.reconstructor as R
 from polysense.core import dataset_format
@@ -95,15 +95,7 @@ def orbit_cameras(self, views):
         pending["radius0"] = float(angles.radius[0, 0])
     if WHICH in ("gt", "gtnoise", "gtsubset"):
         if WHICH in ("gtnoise", "gtsubset"):
-            rng = np.random.default_rng(len(errors))
-            for k in range(1, len(W)):
-                phi = rng.uniform(0, 2 * np.pi)
-                d_az, d_el = np.radians(TOL) * np.cos(phi), np.radians(TOL) * np.sin(phi)
-                side = np.cross([0.0, 0.0, 1.0], W[k][:3, 3])
-                side /= np.linalg.norm(side)
-                turn = np.eye(4)
-                turn[:3, :3] = (Rotation.from_rotvec([0.0, 0.0, d_az]) * Rotation.from_rotvec(side * d_el)).as_matrix()
-                W[k] = turn @ W[k]
+            W = list(turned_on_orbit(np.stack(W), TOL, np.random.default_rng(len(errors))))
         placed = oracle if WHICH == "gtsubset" else np.ones(len(views))
         return np.stack([np.linalg.inv(W[0]) @ w for w in W]), placed
     return T, (oracle if WHICH == "oracle" else confidence)
