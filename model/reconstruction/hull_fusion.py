@@ -69,7 +69,7 @@ def fusion_masks(
     """Masks [V, uH, uW] bool and their intrinsics [V,3,3] from foreground probabilities [V,H,W] on the grid of
     ``K_px``, resampled ``cfg.mask_upsample`` times finer (bilinear, pixel centres at +0.5) and thresholded."""
     u = int(cfg.mask_upsample)
-    if u <= 1:
+    if u <= 1 or len(fg_prob) == 0:  # no view votes: nothing to resample
         return np.asarray(fg_prob) > threshold, np.asarray(K_px, np.float64)
     from scipy import ndimage
 

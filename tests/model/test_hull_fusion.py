@@ -113,3 +113,14 @@ def test_blend_is_clip_at_two_views_and_leans_to_the_hull_with_more():
     )
     w = hf.HullFusionConfig().blend_views / 7  # blend_views / (V - 1)
     np.testing.assert_allclose(blend, entry + w * (clip - entry), atol=1e-9)
+
+
+def test_fusion_masks_upsample_keeps_the_silhouette_and_accepts_no_views():
+    yy, xx = np.mgrid[:16, :16] + 0.5
+    prob = (np.hypot(xx - 8, yy - 8) < 5).astype(np.float64)[None]
+    K = np.array([[[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]])
+    fg, K2 = hf.fusion_masks(prob, K, hf.HullFusionConfig(mask_upsample=2))
+    assert fg.shape == (1, 32, 32) and np.allclose(K2[0], np.diag([2.0, 2.0, 1.0]) @ K[0])
+    assert abs(fg.sum() / 4 - (prob > 0.5).sum()) < 0.1 * (prob > 0.5).sum()  # the same area at 4x the pixels
+    empty, _ = hf.fusion_masks(np.zeros((0, 16, 16)), np.zeros((0, 3, 3)), hf.HullFusionConfig(mask_upsample=2))
+    assert empty.shape == (0, 16, 16)
