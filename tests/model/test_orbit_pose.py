@@ -255,6 +255,17 @@ def test_pack_and_train_on_a_real_dataset_folder_then_resume(tmp_path):
     assert set(ev) == {"2", "4"} and ev["4"]["objects"] == 3
     # the constant answer (every view at the reference's pose) is far off the fixture's sampled cameras
     assert ev["4"]["constant_rra@15"] < 1.0 and 0.0 <= ev["4"]["rra@15"] <= 1.0
+    assert 0.0 <= ev["4"]["views_within7"] <= 1.0
+    assert "far views (> 90°) within 7°" in (tmp_path / "ev" / "orbit_pose_eval.md").read_text()
+
+
+def test_placement_shares_count_the_far_views_apart():
+    from polysense.model.evaluation.orbit_pose_eval import placement_shares
+
+    # four views: two near the reference (both right), two on the far side (one right)
+    within, far = placement_shares(np.array([2.0, 5.0, 30.0, 6.9]), np.array([20.0, 45.0, 120.0, 170.0]))
+    assert within == 0.75 and far == 0.5
+    assert placement_shares(np.array([8.0]), np.array([40.0])) == (0.0, None)  # no far view: None, not 0
 
 
 def test_orbit_pose_checkpoints_that_do_not_fit_are_clear_errors(tmp_path):
