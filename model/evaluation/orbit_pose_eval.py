@@ -8,8 +8,9 @@ pairs, mean pair rotation error). Beside them: the same from view 0's readings a
 the azimuth within 15 deg of view 0, the elevation error, and a constant baseline (every view at view 0's
 pose, the collapsed camera head's answer) on the same pairs. And what placing the views needs
 (:func:`placement_shares`, docs/notes/0020): the share of views whose rotation relative to view 0 is within 7 deg,
-over all views and over the far ones (truly more than 90 deg from view 0), the views that would add the unseen side. Writes ``OUT/orbit_pose_eval.json`` (per object
-and summary) and ``OUT/orbit_pose_eval.md`` (the summary table, also printed).
+over all views and over the far ones (truly more than 90 deg from view 0, the views that would add the unseen
+side). Writes ``OUT/orbit_pose_eval.json`` (per object and summary) and ``OUT/orbit_pose_eval.md`` (the summary
+table, also printed).
 """
 
 from __future__ import annotations
