@@ -16,6 +16,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal
 
+from polysense.model.reconstruction.hull_fill import HullFillConfig
 from polysense.model.reconstruction.hull_fusion import HullFusionConfig
 from polysense.model.reconstruction.mesh_extract import MeshConfig
 from polysense.model.reconstruction.reference_view import ReferenceConfig
@@ -63,6 +64,9 @@ class ReconstructConfig:
     hull_fusion: HullFusionConfig = HullFusionConfig()
     """Hull fusion settings (model/reconstruction/hull_fusion.py): with given poses and two or more views, each view's
     point map is moved into the visual hull of the other views' predicted masks."""
+    hull_fill: HullFillConfig = HullFillConfig()
+    """Hull fill settings (model/reconstruction/hull_fill.py): with given poses, the visual hull's surface where no
+    fused pixel Gaussian lies gets Gaussians of its own (``hull_fill.enabled`` False: off)."""
     mesh: MeshConfig = MeshConfig()
     """TSDF mesh settings (model/reconstruction/mesh_extract.py); ``mesh.watertight`` closes the mesh."""
 

@@ -41,6 +41,7 @@ from polysense.model.network import (
 )
 from polysense.model.reconstruction import known_poses
 from polysense.model.reconstruction.config import ReconstructConfig
+from polysense.model.reconstruction.hull_fill import fill_quats_scales, hull_fill
 from polysense.model.reconstruction.hull_fusion import fuse_into_hull, fusion_masks
 from polysense.model.reconstruction.result import Result
 from polysense.model.reconstruction.views import SENSOR_INPUTS, ImageInput, PreparedView, ViewSensors, prepare_view
@@ -309,6 +310,10 @@ class Reconstructor:
         given = cam0_from_cam is not None
         if fuse:
             kept = pixel_set.index(hull_keep)
+            if self.config.hull_fill.enabled:
+                t1 = time.perf_counter()
+                kept = GaussianSet.cat([kept, self._hull_fill(out, kept)])
+                timings["hull_fill"] = time.perf_counter() - t1
         else:  # one view, or pose-free: unplaced views add nothing
             kept = pixel_set if trusted.all() else _trusted_only(pixel_set, trusted)
         timings["carve"] = time.perf_counter() - t0
@@ -451,6 +456,39 @@ class Reconstructor:
         r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
         fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
         return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
+
+    def _hull_fill(self, out: ReconOutput, fused: GaussianSet) -> GaussianSet:
+        """Known poses: Gaussians on the visual hull's surface (the voting views' predicted masks, as hull fusion
+        reads them) where no fused Gaussian lies (model/reconstruction/hull_fill.py); view_index -1, footprint 0."""
+        v = out.points_own.shape[1]
+        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
+        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_VOTING_PIXELS)
+        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
+        fg, K = fusion_masks(
+            out.fg_prob[0].float().cpu().numpy()[views], model_intrinsics(out)[views], self.config.hull_fusion
+        )
+        visible = fused.opacities > 0.05
+        fill = hull_fill(
+            fused.means[visible].double().numpy(),
+            fused.colors_rgb[visible].double().numpy(),
+            T,
+            K,
+            fg,
+            self.config.hull_fill,
+        )
+        quats, scales = fill_quats_scales(fill)
+        n = len(fill.means)
+        like = fused.means
+        return GaussianSet(
+            means=torch.from_numpy(fill.means).to(like),
+            quats_wxyz=torch.from_numpy(quats).to(like),
+            scales=torch.from_numpy(scales).to(like),
+            opacities=torch.full((n,), self.config.hull_fill.opacity).to(like),
+            colors_rgb=torch.from_numpy(fill.colors_rgb).to(like),
+            confidence=torch.full((n,), self.config.hull_fill.opacity).to(like),
+            view_index=torch.full((n,), -1, dtype=torch.long),
+            footprint=torch.zeros(n).to(like),
+        )
 
     def _merge(self, pixel_set: GaussianSet, progress: Progress, timings: dict[str, float]) -> tuple[GaussianSet, bool]:
         """Prune + merge (``timings["merge"]``); with merging off or unavailable, the pruned pixel-aligned set."""

@@ -7,6 +7,7 @@ import pytest
 from conftest import require
 
 from polysense.core import frames
+from polysense.core import visual_hull as core_hull
 from polysense.model.evaluation import strict_score as SS
 from polysense.model.evaluation.baselines import (
     BaselineInput,
@@ -93,9 +94,9 @@ def test_carve_matches_its_slow_twin(axis_views):
     small = K.copy()
     small[:, :2] /= 8  # 24^2 masks keep the slow twin quick
     masks = np.stack([m[4::8, 4::8] for m in np.isfinite(D)])
-    origin, voxel, dims = visual_hull.cube_grid(np.zeros(3), 1.0, 12)
-    fast = visual_hull.carve(masks, small, W, origin, voxel, dims)
-    slow = visual_hull.carve_reference(masks, small, W, origin, voxel, dims)
+    origin, voxel, dims = core_hull.cube_grid(np.zeros(3), 1.0, 12)
+    fast = core_hull.carve(masks, small, W, origin, voxel, dims)
+    slow = core_hull.carve_reference(masks, small, W, origin, voxel, dims)
     np.testing.assert_array_equal(fast, slow)
     assert 0 < fast.sum() < fast.size
 

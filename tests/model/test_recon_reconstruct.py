@@ -284,3 +284,41 @@ def test_mesh_fuses_only_the_placed_views(setup, monkeypatch):
     assert given.poses_given and result_mesh(given) == 3
     one = Reconstructor(model=model).reconstruct(imgs[:1])
     assert result_mesh(one) == 1
+
+
+def test_hull_fill_adds_hull_surface_only_with_given_poses(setup):
+    """Given poses: the visual hull's surface away from the fused Gaussians gets fill Gaussians (view_index -1 at
+    the fill's opacity, every one inside each view's predicted silhouette); pose-free or disabled: none."""
+    from polysense.core import dataset_format
+    from polysense.model.reconstruction import known_poses
+    from polysense.model.reconstruction.hull_fill import HullFillConfig
+    from polysense.model.reconstruction.silhouette import inside_silhouette_many
+
+    root, path = setup
+    obj = root / "fake-box-000"
+    imgs = [obj / "rgb" / f"{i:04d}.png" for i in range(3)]
+    model, _ = ckpt.load_model(path)
+    with torch.no_grad():  # every pixel foreground, so that each view votes
+        model.pixel_out.bias[7] = 3.0
+    cams, _ = dataset_format.read_cameras(obj)
+    T = known_poses.relative_poses(np.stack([c.world_from_cam for c in cams]))
+    cfg = ReconstructConfig(merge=False, hull_fill=HullFillConfig(max_gap_voxels=1e9))
+
+    def fill_of(res):
+        g = res.gaussians
+        return g.means[(g.view_index == -1) & torch.isclose(g.opacities, torch.tensor(0.9))].double().numpy()
+
+    given = Reconstructor(model=model, config=cfg).reconstruct(imgs, cam0_from_cam=T)
+    fill = fill_of(given)
+    assert len(fill) > 0 and "hull_fill" in given.timings_s
+    cam_from_cam0 = np.stack([np.linalg.inv(t) for t in given.cam0_from_cam])
+    for k in range(len(T)):  # where a fill point lands in a view's frame, it lands on that view's silhouette
+        p = fill @ cam_from_cam0[k][:3, :3].T + cam_from_cam0[k][:3, 3]
+        uv = p[:, :2] / p[:, 2:] @ given.K_model_px[k][:2, :2].T + given.K_model_px[k][:2, 2]
+        s = given.fg_prob.shape[-1]
+        framed = (p[:, 2] > 0) & (uv >= 0).all(1) & (uv < s).all(1)
+        on = inside_silhouette_many(fill, cam_from_cam0[k : k + 1], given.K_model_px[k], given.fg_prob[k] > 0.5)[0]
+        assert framed.any() and on[framed].all()
+    off = Reconstructor(model=model, config=dataclasses.replace(cfg, hull_fill=HullFillConfig(enabled=False)))
+    assert len(fill_of(off.reconstruct(imgs, cam0_from_cam=T))) == 0
+    assert len(fill_of(Reconstructor(model=model, config=cfg).reconstruct(imgs))) == 0
