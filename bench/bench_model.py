@@ -43,6 +43,7 @@ STAGES = (
     "network",
     "orbit_pose",
     "hull_fusion",
+    "hull_fill",
     "merge",
     "write_gaussians",
     "mesh",
@@ -233,8 +234,8 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         f"{meta['threads']} torch threads, {meta['device']}; model: {meta['model']} ({meta['params_m']:.2f} M "
         f"parameters, input {meta['image_size']}²); inputs {meta['input_size']}² RGBA PNGs; median of "
         f"{meta['repeats']} runs after a warm-up. `wall` is image files to written `gaussians.ply`/`cameras.json`/"
-        "mesh, model loading excluded. Stage columns are the pose-free run's; `hull fusion` is the known-pose "
-        "run's (an orbit cameras.json)."
+        "mesh, model loading excluded. Stage columns are the pose-free run's; `hull fusion` and `hull fill` are "
+        "the known-pose run's (an orbit cameras.json)."
         + (
             f" `previous` is revision {prev}'s own benchmark (its default settings), run first in the same process "
             "tree on the same machine."
@@ -243,9 +244,9 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
         ),
         "",
         "| views | load images s | reference view s | network s | orbit pose s | merge s | write PLY s | mesh s | "
-        "wall s, pose-free | hull fusion s | wall s, known poses | wall s, previous | Gaussians written | "
+        "wall s, pose-free | hull fusion s | hull fill s | wall s, known poses | wall s, previous | Gaussians written | "
         "pixel Gaussians | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         keys = (
@@ -259,6 +260,7 @@ def write_report(out: Path, rows: list[dict], train_row: dict | None, meta: dict
             "mesh",
             "wall_s",
             "hull_fusion_known",
+            "hull_fill_known",
             "wall_known_s",
             "wall_previous_s",
             "gaussians_written",
@@ -367,7 +369,12 @@ def main(argv: list[str] | None = None) -> int:
         train_row = bench_training(args.data, args.train_steps, Path(td)) if args.data else None
     by_views = {r["views"]: r for r in previous}
     for row, k in zip(rows, known):
-        row.update(wall_known_s=k["wall_s"], hull_fusion_known=k["hull_fusion"], mesh_known=k["mesh"])
+        row.update(
+            wall_known_s=k["wall_s"],
+            hull_fusion_known=k["hull_fusion"],
+            hull_fill_known=k["hull_fill"],
+            mesh_known=k["mesh"],
+        )
         row["wall_previous_s"] = by_views.get(row["views"], {}).get("wall_s")
     if train_row:
         print(json.dumps(train_row))

@@ -1,0 +1,39 @@
+"""Probe: a known-pose ``polysense eval --oracle-poses`` run against ``polysense compare --methods hull-gt`` on the
+same objects and views, paired per object: the mean difference of strict F@0.05 and F@0.02 at 4 and 8 views
+with its standard error over objects.
+
+    python docs/probes/known_pose_vs_hull.py docs/eval_test8/eval_oracle/eval.json docs/eval_test8/compare_hull/compare.json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+
+def main(eval_json: str, compare_json: str) -> None:
+    runs = json.load(open(eval_json))["records"]
+    hull = {
+        (r["uid"], int(r["views"])): r["strict"]
+        for r in json.load(open(compare_json))["records"]
+        if r["method"] == "hull-gt" and r.get("strict")
+    }
+    print("| views | strict F | polysense | hull-gt | paired difference |")
+    print("|---:|---|---:|---:|---:|")
+    for n in (4, 8):
+        for tau in ("0.05", "0.02"):
+            pairs = [
+                (r["merged_strict"][f"fscore@{tau}"], hull[(r["uid"], n)][f"fscore@{tau}"])
+                for r in runs
+                if int(r["views"]) == n and (r["uid"], n) in hull
+            ]
+            a, b = np.array(pairs).T
+            d = a - b
+            se = d.std(ddof=1) / np.sqrt(len(d))
+            print(f"| {n} | @{tau} | {a.mean():.3f} | {b.mean():.3f} | {d.mean():+.3f} ± {se:.3f} ({len(d)} objects) |")
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:3])
