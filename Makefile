@@ -69,7 +69,8 @@ bench: setup
 # 2. the same 450 objects rendered at 128² (~40 min) and 4,028 new ones at 64² (seed 100, ~62 min);
 # 3. the `cpu_shared` preset fine-tuned from step 1 on both (3,000 steps, 2-6 views, ~45 min);
 # 4. the orbit-pose network (pose-free cameras) on 5,000 objects of data/train5k + data/train128 (7,000 steps, ~74 min);
-# 5. its second stage with the pair elevation-difference head, from step 4's weights (5,000 steps, ~55 min).
+# 5. its second stage with the pair elevation-difference head, from step 4's weights (5,000 steps, ~55 min);
+# 6. its third stage with sharper soft labels, from step 5's weights (4,000 steps, ~75 min on one thread).
 # The training curves in docs/training/ are the runs' own files, copied.
 TRAIN_GEN := --views 8 --samples 32 --sensors rgb depth normal mask points --points.near-surface-count 0 \
   --points.uniform-count 0 --no-write-glb
@@ -90,8 +91,13 @@ checkpoint: setup
 	mkdir -p docs/training/orbit_pose && cp runs/orbit_pose/curve.json docs/training/orbit_pose/
 	$(PY) -m polysense.cli train-pose --data-roots data/train5k data/train128 --run-dir runs/orbit_pose_ft \
 	  --init-from runs/orbit_pose/orbit_pose.safetensors --steps 5000 --lr 3e-4 --warmup 100 --seed 1 \
-	  --model.elevation-delta-bins 20 --export model/checkpoints/orbit_pose.safetensors
+	  --model.elevation-delta-bins 20
 	mkdir -p docs/training/orbit_pose_ft && cp runs/orbit_pose_ft/curve.json docs/training/orbit_pose_ft/
+	$(PY) -m polysense.cli train-pose --data-roots data/train5k data/train128 --run-dir runs/orbit_pose_s3 \
+	  --init-from runs/orbit_pose_ft/orbit_pose.safetensors --steps 4000 --lr 2e-4 --warmup 100 --seed 2 \
+	  --azimuth-sigma-deg 6 --elevation-sigma-deg 3 --elevation-delta-sigma-deg 2 --model.elevation-delta-bins 20 \
+	  --export model/checkpoints/orbit_pose.safetensors
+	mkdir -p docs/training/orbit_pose_s3 && cp runs/orbit_pose_s3/curve.json docs/training/orbit_pose_s3/
 
 # The held-out check of this release (docs/eval_test3/PROTOCOL.md, committed before the split existed): data/test3
 # (27 objects, seed 43), every method of polysense compare, then polysense eval pose-free and with ground-truth
