@@ -58,10 +58,18 @@ class _Killer(threading.Thread):
         while not self.stop.is_set() and len(self.killed) < self.times:
             for p in self.tmp_root.glob(f"{self.uid}.*") if self.tmp_root.is_dir() else []:
                 pid = int(p.name.rsplit(".", 1)[1])
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes() if Path(f"/proc/{pid}").exists() else b""
-                if pid not in self.killed and cmd.startswith(b"ray::build") and _descends_from_us(pid):
+                if pid in self.killed:  # its half-written folder outlives it
+                    continue
+                try:  # the worker may exit between the listing and the read (its /proc entry goes with it)
+                    cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+                except OSError:
+                    continue
+                if cmd.startswith(b"ray::build") and _descends_from_us(pid):
                     time.sleep(0.2)  # inside generate_object: files are being written
-                    os.kill(pid, signal.SIGKILL)
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        continue
                     self.killed.append(pid)
             time.sleep(0.01)
 
