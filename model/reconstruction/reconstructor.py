@@ -300,7 +300,8 @@ class Reconstructor:
         fuse = cam0_from_cam is not None and v > 1
         if fuse:
             t0 = time.perf_counter()
-            out, hull_keep = self._fuse_into_hull(out)
+            voting = self._voting_masks(out)
+            out, hull_keep = self._fuse_into_hull(out, voting)
             timings["hull_fusion"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.inference_mode():
@@ -312,7 +313,7 @@ class Reconstructor:
             kept = pixel_set.index(hull_keep)
             if self.config.hull_fill.enabled:
                 t1 = time.perf_counter()
-                kept = GaussianSet.cat([kept, self._hull_fill(out, kept)])
+                kept = GaussianSet.cat([kept, self._hull_fill(kept, voting)])
                 timings["hull_fill"] = time.perf_counter() - t1
         else:  # one view, or pose-free: unplaced views add nothing
             kept = pixel_set if trusted.all() else _trusted_only(pixel_set, trusted)
@@ -433,33 +434,10 @@ class Reconstructor:
             input_order=np.asarray(order),
         )
 
-    def _fuse_into_hull(self, out: ReconOutput) -> tuple[ReconOutput, torch.Tensor]:
-        """Known poses: each view's point map moved along its pixel rays into the visual hull of the other views'
-        predicted masks (model/reconstruction/hull_fusion.py; Gaussian scales follow the distance). Returns the
-        fused output and keep [V*H*W + Q] in ``pixel_gaussian_set`` order: foreground pixels whose ray misses
-        the hull, background pixels and query Gaussians outside it are dropped (views with an almost empty
-        predicted mask do not vote)."""
-        v, H, W = out.points_own.shape[1:4]
-        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
-        views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_VOTING_PIXELS)
-        slot = np.full(v, -1)
-        slot[views] = np.arange(len(views))
-        src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
-        means = np.concatenate(
-            [out.points_cam0[0].double().cpu().numpy().reshape(-1, 3), out.query_means[0].double().cpu().numpy()]
-        )
-        src = np.concatenate([src, np.full(out.query_means.shape[1], -1)])
-        T = out.cam0_from_cam[0].double().cpu().numpy()[views]
-        cfg = self.config.hull_fusion
-        fg, K = fusion_masks(out.fg_prob[0].float().cpu().numpy()[views], model_intrinsics(out)[views], cfg)
-        _, keep, ratio = fuse_into_hull(means, src, T, K, fg, cfg)
-        r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
-        fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
-        return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
-
-    def _hull_fill(self, out: ReconOutput, fused: GaussianSet) -> GaussianSet:
-        """Known poses: Gaussians on the visual hull's surface (the voting views' predicted masks, as hull fusion
-        reads them) where no fused Gaussian lies (model/reconstruction/hull_fill.py); view_index -1, footprint 0."""
+    def _voting_masks(self, out: ReconOutput) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(voting views [K] (views with an almost empty predicted mask do not vote), their ``cam0_from_cam``
+        [K,4,4], masks [K,uH,uW] and intrinsics [K,3,3] on the masks' grid (:func:`fusion_masks`)): what hull
+        fusion and the hull fill carve with."""
         v = out.points_own.shape[1]
         fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
         views = np.flatnonzero(fg_all.reshape(v, -1).sum(1) >= _MIN_VOTING_PIXELS)
@@ -467,6 +445,38 @@ class Reconstructor:
         fg, K = fusion_masks(
             out.fg_prob[0].float().cpu().numpy()[views], model_intrinsics(out)[views], self.config.hull_fusion
         )
+        return views, T, fg, K
+
+    def _fuse_into_hull(
+        self, out: ReconOutput, voting: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    ) -> tuple[ReconOutput, torch.Tensor]:
+        """Known poses: each view's point map moved along its pixel rays into the visual hull of the other views'
+        predicted masks (model/reconstruction/hull_fusion.py; Gaussian scales follow the distance; ``voting``
+        from :meth:`_voting_masks`). Returns the fused output and keep [V*H*W + Q] in ``pixel_gaussian_set``
+        order: foreground pixels whose ray misses the hull, background pixels and query Gaussians outside it are
+        dropped."""
+        v, H, W = out.points_own.shape[1:4]
+        views, T, fg, K = voting
+        fg_all = out.fg_prob[0].float().cpu().numpy() > 0.5
+        slot = np.full(v, -1)
+        slot[views] = np.arange(len(views))
+        src = np.where(fg_all, slot[:, None, None], -1).reshape(-1)  # -1: tested as a point, never moved
+        means = np.concatenate(
+            [out.points_cam0[0].double().cpu().numpy().reshape(-1, 3), out.query_means[0].double().cpu().numpy()]
+        )
+        src = np.concatenate([src, np.full(out.query_means.shape[1], -1)])
+        _, keep, ratio = fuse_into_hull(means, src, T, K, fg, self.config.hull_fusion)
+        r = torch.from_numpy(ratio[: v * H * W].reshape(1, v, H, W, 1)).to(out.points_own)
+        fused = dataclasses.replace(out, points_own=out.points_own * r, pixel_scales=out.pixel_scales * r)
+        return with_poses(fused, out.cam0_from_cam), torch.from_numpy(keep)
+
+    def _hull_fill(
+        self, fused: GaussianSet, voting: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    ) -> GaussianSet:
+        """Known poses: Gaussians on the visual hull's surface (the voting views' predicted masks, as hull fusion
+        reads them: :meth:`_voting_masks`) where no fused Gaussian lies (model/reconstruction/hull_fill.py);
+        view_index -1, footprint 0."""
+        _, T, fg, K = voting
         visible = fused.opacities > 0.05
         fill = hull_fill(
             fused.means[visible].double().numpy(),
