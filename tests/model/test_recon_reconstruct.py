@@ -289,7 +289,7 @@ def test_mesh_fuses_only_the_placed_views(setup, monkeypatch):
 def test_hull_fill_adds_hull_surface_only_with_given_poses(setup):
     """Given poses: the visual hull's surface away from the fused Gaussians gets fill Gaussians (view_index -1 at
     the fill's opacity, every one inside each view's predicted silhouette); pose-free or disabled: none."""
-    from polysense.core import dataset_format
+    from polysense.core import dataset_format, frames
     from polysense.model.reconstruction import known_poses
     from polysense.model.reconstruction.hull_fill import HullFillConfig
     from polysense.model.reconstruction.silhouette import inside_silhouette_many
@@ -311,10 +311,10 @@ def test_hull_fill_adds_hull_surface_only_with_given_poses(setup):
     given = Reconstructor(model=model, config=cfg).reconstruct(imgs, cam0_from_cam=T)
     fill = fill_of(given)
     assert len(fill) > 0 and "hull_fill" in given.timings_s
-    cam_from_cam0 = np.stack([np.linalg.inv(t) for t in given.cam0_from_cam])
+    cam_from_cam0 = np.stack([frames.invert_rigid(t) for t in given.cam0_from_cam])
     for k in range(len(T)):  # where a fill point lands in a view's frame, it lands on that view's silhouette
-        p = fill @ cam_from_cam0[k][:3, :3].T + cam_from_cam0[k][:3, 3]
-        uv = p[:, :2] / p[:, 2:] @ given.K_model_px[k][:2, :2].T + given.K_model_px[k][:2, 2]
+        p = frames.transform_points(cam_from_cam0[k], fill)
+        uv = frames.project_points_cv(p, given.K_model_px[k])
         s = given.fg_prob.shape[-1]
         framed = (p[:, 2] > 0) & (uv >= 0).all(1) & (uv < s).all(1)
         on = inside_silhouette_many(fill, cam_from_cam0[k : k + 1], given.K_model_px[k], given.fg_prob[k] > 0.5)[0]
