@@ -58,6 +58,13 @@ class OrbitPoseConfig:
     pixels each): an azimuth change moves a surface point sideways, an elevation change a little up or down."""
     correlation_channels: int = 32
     """Features are projected (1x1 convolution) to this width and unit-normalized before correlating."""
+    fine_correlation_radius: tuple[int, int] | None = None
+    """A second local correlation on the encoder's first features (half the image resolution, 2 image pixels
+    each), this vertical and horizontal reach in those pixels; None: none. At the last features one pixel is 4
+    image pixels, about the sideways shift of a surface point under a 10-degree azimuth change of a 38-pixel
+    object, so the coarse correlation cannot tell 7 degrees from 14. Its branch (:attr:`OrbitPoseNet.fine_pair`)
+    adds to the pair head's first layer and starts at zero, so weights trained without it load unchanged and
+    give the same readings until it is trained."""
     radius_prior: float = 1.85
     """exp(radius head) multiplies this (the generator's mean camera radius, object units)."""
     elevation_delta_bins: int = 0
@@ -140,6 +147,15 @@ class OrbitPoseNet(nn.Module):
             nn.Conv2d(corr + 2 * ch[-1], h, 1), nn.GELU(), _conv(h, h, 2), _conv(h, h, 2), nn.Flatten(),
             nn.Linear(flat, hid), nn.GELU(),
         )  # fmt: skip
+        self.fine_correlation_proj, self.fine_pair = None, None
+        if cfg.fine_correlation_radius is not None:
+            fy, fx = cfg.fine_correlation_radius
+            self.fine_correlation_proj = nn.Conv2d(ch[0], cfg.correlation_channels, 1)
+            k, mid = 2 ** (len(ch) - 1), cfg.correlation_channels  # down to the last features' grid
+            last = nn.Conv2d(mid, h, k, k)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+            self.fine_pair = nn.Sequential(nn.Conv2d(2 * (2 * fy + 1) * (2 * fx + 1), mid, 1), nn.GELU(), last)
         self.azimuth = nn.Sequential(nn.Linear(3 * hid, hid), nn.GELU(), nn.Linear(hid, cfg.azimuth_bins))
         d = cfg.elevation_delta_bins
         self.elevation_delta = (
@@ -148,13 +164,26 @@ class OrbitPoseNet(nn.Module):
 
     def encode(self, rgb: Tensor) -> Tensor:
         """[N, 3, S, S] in [0, 1] -> features [N, C, S/4, S/4] (with the background-difference cue)."""
+        return self.encode_levels(rgb)[1]
+
+    def encode_levels(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
+        """[N, 3, S, S] in [0, 1] -> the first features [N, C0, S/2, S/2] and the last [N, C, S/4, S/4]."""
         x = torch.cat([rgb, background_difference(rgb)], 1)
-        return self.encoder(x)
+        first = self.encoder[:2](x)
+        return first, self.encoder[2:](first)
+
+    def correlation_features(self, first: Tensor, last: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Unit-normalized correlation features of the last features, and of the first ones (None without
+        ``fine_correlation_radius``)."""
+        u = F.normalize(self.correlation_proj(last), dim=1)
+        if self.fine_correlation_proj is None:
+            return u, None
+        return u, F.normalize(self.fine_correlation_proj(first), dim=1)
 
     def forward(self, rgb: Tensor) -> OrbitPoseOutput:
         """rgb [B, V, 3, S, S] in [0, 1]; view 0 is the reference."""
         b, v = rgb.shape[:2]
-        feats = self.encode(torch.cat([rgb.flatten(0, 1), rgb[:, 0].flip(-1)], 0))
+        first, feats = self.encode_levels(torch.cat([rgb.flatten(0, 1), rgb[:, 0].flip(-1)], 0))
         f = feats[: b * v].unflatten(0, (b, v))  # [B, V, C, s, s]
         g = self.view_head(f.flatten(0, 1))  # [B*V, hid]
         elevation_logits = self.elevation(g).view(b, v, -1)
@@ -163,16 +192,20 @@ class OrbitPoseNet(nn.Module):
         if v == 1:
             return OrbitPoseOutput(elevation_logits, log_radius, rgb.new_zeros(b, 1, self.cfg.azimuth_bins))
 
-        unit = F.normalize(self.correlation_proj(feats), dim=1)
+        unit, fine = self.correlation_features(first, feats)
         u = unit[: b * v].unflatten(0, (b, v))
         u_ref_m = unit[b * v :]  # [B, c, s, s]: view 0 mirrored
 
         def refs(x: Tensor) -> Tensor:  # the reference's [B, ...] for each of the V-1 other views
             return x[:, None].expand(-1, v - 1, *x.shape[1:]).flatten(0, 1)
 
+        fine_args = ()
+        if fine is not None:
+            uf = fine[: b * v].unflatten(0, (b, v))
+            fine_args = (refs(uf[:, 0]), refs(fine[b * v :]), uf[:, 1:].flatten(0, 1))
         az, de = self.pair_logits(
             refs(f[:, 0]), refs(u[:, 0]), refs(u_ref_m), refs(g[:, 0]),
-            f[:, 1:].flatten(0, 1), u[:, 1:].flatten(0, 1), g[:, 1:].flatten(0, 1),
+            f[:, 1:].flatten(0, 1), u[:, 1:].flatten(0, 1), g[:, 1:].flatten(0, 1), *fine_args,
         )  # fmt: skip
         az = az.view(b, v - 1, -1)
         azimuth_logits = torch.cat([az.new_zeros(b, 1, az.shape[-1]), az], 1)
@@ -182,14 +215,32 @@ class OrbitPoseNet(nn.Module):
         return OrbitPoseOutput(elevation_logits, log_radius, azimuth_logits, de)
 
     def pair_logits(
-        self, f_ref: Tensor, u_ref: Tensor, u_ref_m: Tensor, g_ref: Tensor, f: Tensor, u: Tensor, g: Tensor
+        self,
+        f_ref: Tensor,
+        u_ref: Tensor,
+        u_ref_m: Tensor,
+        g_ref: Tensor,
+        f: Tensor,
+        u: Tensor,
+        g: Tensor,
+        uf_ref: Tensor | None = None,
+        uf_ref_m: Tensor | None = None,
+        uf: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """Azimuth logits [N, A] and elevation-difference logits [N, D] (None without that head) of N views
         (features f, correlation features u, view-head vectors g) relative to N reference views (the same, and
-        u_ref_m of the reference mirrored)."""
+        u_ref_m of the reference mirrored); ``uf*``: the first features' correlation features, the same way
+        (needed with ``fine_correlation_radius``)."""
         r = self.cfg.correlation_radius
         corr = torch.cat([local_correlation(u, u_ref, r), local_correlation(u, u_ref_m, r)], 1)
-        p = self.pair_head(torch.cat([corr, f, f_ref], 1))  # input: 2 x displacements + 2C channels
+        x = self.pair_head[0](torch.cat([corr, f, f_ref], 1))  # input: 2 x displacements + 2C channels
+        if self.fine_pair is not None:
+            if uf is None or uf_ref is None or uf_ref_m is None:
+                raise ValueError("OrbitPoseNet.pair_logits: this config's fine correlation needs uf, uf_ref, uf_ref_m")
+            rf = self.cfg.fine_correlation_radius
+            fine = torch.cat([local_correlation(uf, uf_ref, rf), local_correlation(uf, uf_ref_m, rf)], 1)
+            x = x + self.fine_pair(fine)
+        p = self.pair_head[1:](x)
         h = torch.cat([p, g_ref, g], -1)
         return self.azimuth(h), (self.elevation_delta(h) if self.elevation_delta is not None else None)
 
@@ -203,8 +254,8 @@ class OrbitPoseNet(nn.Module):
         probabilities (azimuth, elevation) and log radii."""
         v = rgb.shape[1]
         x = rgb[0]
-        feats = self.encode(torch.cat([x, x.flip(-1)], 0))
-        unit = F.normalize(self.correlation_proj(feats), dim=1)
+        first, feats = self.encode_levels(torch.cat([x, x.flip(-1)], 0))
+        unit, fine = self.correlation_features(first, feats)
         g_all = self.view_head(feats)
         i, j = torch.meshgrid(torch.arange(v), torch.arange(v), indexing="ij")
         off = (i != j).flatten()
@@ -212,11 +263,14 @@ class OrbitPoseNet(nn.Module):
 
         nd = self.cfg.elevation_delta_bins
 
-        def read(f: Tensor, u: Tensor, u_m: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        def read(
+            f: Tensor, u: Tensor, u_m: Tensor, g: Tensor, uf: Tensor | None, uf_m: Tensor | None
+        ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
             logits = torch.zeros(v * v, self.cfg.azimuth_bins, dtype=feats.dtype, device=feats.device)
             de = torch.zeros(v * v, nd, dtype=feats.dtype, device=feats.device) if nd else None
             if v > 1:
-                logits[off], de_off = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j])
+                fine_args = () if uf is None or uf_m is None else (uf[i], uf_m[i], uf[j])
+                logits[off], de_off = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j], *fine_args)
                 if de is not None:
                     de[off] = de_off
             return (
@@ -226,9 +280,10 @@ class OrbitPoseNet(nn.Module):
                 (de.view(v, v, -1) if de is not None else None),
             )
 
-        el, rad, az, de = read(feats[:v], unit[:v], unit[v:], g_all[:v])
+        uf, uf_m = (None, None) if fine is None else (fine[:v], fine[v:])
+        el, rad, az, de = read(feats[:v], unit[:v], unit[v:], g_all[:v], uf, uf_m)
         if mirror_average:  # a mirror negates every azimuth difference and keeps every elevation
-            el_m, rad_m, az_m, de_m = read(feats[v:], unit[v:], unit[:v], g_all[v:])
+            el_m, rad_m, az_m, de_m = read(feats[v:], unit[v:], unit[:v], g_all[v:], uf_m, uf)
             rev = torch.remainder(-torch.arange(self.cfg.azimuth_bins, device=az.device), self.cfg.azimuth_bins)
             not_diag = (~torch.eye(v, dtype=torch.bool, device=az.device))[..., None]
             el = 0.5 * (el.log_softmax(-1) + el_m.log_softmax(-1))
@@ -241,7 +296,25 @@ class OrbitPoseNet(nn.Module):
 
 def local_correlation(a: Tensor, b: Tensor, radius: tuple[int, int]) -> Tensor:
     """[N, (2ry+1)(2rx+1), H, W]: at every pixel of ``a``, the dot product of its feature with ``b``'s feature at
-    each displacement (dy, dx), |dy| <= ry, |dx| <= rx (zero beyond the border); a, b [N, C, H, W]."""
+    each displacement (dy, dx), |dy| <= ry, |dx| <= rx (zero beyond the border), dy-major; a, b [N, C, H, W].
+
+    Per vertical displacement one batched matrix product of every row of ``a`` with the padded row of ``b``
+    ([W, C] x [C, W + 2rx]), of which the band |dx| <= rx is kept: more arithmetic than the shift-and-multiply
+    twin (:func:`local_correlation_reference`) but in matrix products, measured 6x faster forward and backward
+    at 32 x 32 x 32 with a (2, 8) reach on one thread."""
+    ry, rx = radius
+    n, _, h, w = a.shape
+    bp = F.pad(b, (rx, rx, ry, ry)).permute(0, 2, 3, 1)  # [N, H + 2ry, W + 2rx, C]
+    at = a.permute(0, 2, 3, 1)  # [N, H, W, C]
+    band = (torch.arange(w, device=a.device)[:, None] + torch.arange(2 * rx + 1, device=a.device)[None]).expand(
+        n, h, w, -1
+    )
+    rows = [(at @ bp[:, dy : dy + h].transpose(-1, -2)).gather(-1, band) for dy in range(2 * ry + 1)]
+    return torch.cat(rows, -1).permute(0, 3, 1, 2)
+
+
+def local_correlation_reference(a: Tensor, b: Tensor, radius: tuple[int, int]) -> Tensor:
+    """Slow twin of :func:`local_correlation`: one shifted elementwise product per displacement."""
     ry, rx = radius
     h, w = a.shape[-2:]
     bp = F.pad(b, (rx, rx, ry, ry))
