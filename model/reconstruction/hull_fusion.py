@@ -82,7 +82,9 @@ def fusion_masks(
 def _inside_all(
     points: np.ndarray, cam_from_cam0: np.ndarray, K_px: np.ndarray, fg: np.ndarray, own_view: np.ndarray
 ) -> np.ndarray:
-    """Bool [...]: the points (reference frame) land on foreground in every view but their own.
+    """Bool [...]: the points (reference frame) land on foreground in every view but their own. Beyond a view's
+    image a point takes its nearest border pixel (``replicate_edges``), so an object the frame cuts is not carved
+    where the frame cut it, while the frame's background edges still bound the hull.
 
     points [R, S, 3] for R rays with S samples each; own_view [R] (-1: no own view, e.g. a query Gaussian)."""
     R, S, _ = points.shape
@@ -90,7 +92,7 @@ def _inside_all(
     inside = np.ones(R * S, bool)
     own = np.repeat(own_view, S)
     for k in range(len(fg)):
-        on = inside_silhouette_many(flat, cam_from_cam0[k : k + 1], K_px[k], fg[k])[0]
+        on = inside_silhouette_many(flat, cam_from_cam0[k : k + 1], K_px[k], fg[k], replicate_edges=True)[0]
         inside &= on | (own == k)
     return inside.reshape(R, S)
 
@@ -215,8 +217,9 @@ def ray_hull_interval_reference(
             col = np.floor(K_px[k][0, 0] * q[:, 0] / np.where(z > 1e-9, z, 1) + K_px[k][0, 2]).astype(int)
             row = np.floor(K_px[k][1, 1] * q[:, 1] / np.where(z > 1e-9, z, 1) + K_px[k][1, 2]).astype(int)
             H, W = fg[k].shape
-            ok = (z > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+            col, row = np.clip(col, 0, W - 1), np.clip(row, 0, H - 1)  # beyond the frame: the nearest border pixel
             on = np.zeros(samples, bool)
+            ok = z > 1e-9
             on[ok] = fg[k][row[ok], col[ok]]
             inside &= on
         if inside.any():

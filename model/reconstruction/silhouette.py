@@ -13,7 +13,9 @@ background in some view is either a floater or sits in a misplaced view. Users:
 Conventions: per view ``cam0_from_cam`` [V,4,4] (OpenCV axes), pinhole ``K_px`` [V,3,3] at the mask's pixel
 grid, masks ``fg`` [V,H,W] bool. A point projects to pixel ``(floor(u), floor(v))`` with
 ``u = fx x / z + cx`` (pixel centres at +0.5). Points behind a camera or outside its image are *outside*
-that view's silhouette (object-centric captures keep the object in frame). numpy only.
+that view's silhouette (object-centric captures keep the object in frame), unless ``replicate_edges``: then a
+point outside the image takes the value of the nearest border pixel, so a mask the frame cuts extends beyond the
+frame where it is cut (and only there). numpy only.
 """
 
 from __future__ import annotations
@@ -36,10 +38,13 @@ def _pixels_of_cam_points(points_cam: np.ndarray, K_px: np.ndarray) -> tuple[np.
     )
 
 
-def _on_mask(points_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray) -> np.ndarray:
-    """Bool [...]: camera-frame points [..., 3] in front of the camera that land on a foreground pixel of fg [H,W]."""
+def _on_mask(points_cam: np.ndarray, K_px: np.ndarray, fg: np.ndarray, replicate_edges: bool = False) -> np.ndarray:
+    """Bool [...]: camera-frame points [..., 3] in front of the camera that land on a foreground pixel of fg [H,W]
+    (``replicate_edges``: beyond the image, on the nearest border pixel)."""
     col, row, z = _pixels_of_cam_points(points_cam, K_px)
     H, W = fg.shape
+    if replicate_edges:
+        col, row = np.clip(col, 0, W - 1), np.clip(row, 0, H - 1)
     ok = (z > 1e-9) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
     out = np.zeros(z.shape, bool)
     out[ok] = fg[row[ok], col[ok]]
@@ -62,13 +67,13 @@ def inside_silhouette(
 
 
 def inside_silhouette_many(
-    points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray
+    points_src: np.ndarray, cam_from_src: np.ndarray, K_px: np.ndarray, fg: np.ndarray, replicate_edges: bool = False
 ) -> np.ndarray:
     """Bool [P, N]: :func:`inside_silhouette` for P poses at once. ``points_src`` [N,3] in any frame,
-    ``cam_from_src`` [P,4,4] the view's camera from that frame."""
+    ``cam_from_src`` [P,4,4] the view's camera from that frame; ``replicate_edges``: see the module docstring."""
     T = np.asarray(cam_from_src, np.float64)
     q = np.einsum("pij,nj->pni", T[:, :3, :3], np.asarray(points_src, np.float64)) + T[:, None, :3, 3]
-    return _on_mask(q, K_px, fg)
+    return _on_mask(q, K_px, fg, replicate_edges)
 
 
 def inside_silhouette_reference(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from polysense.core import frames
 from polysense.model.reconstruction import hull_fusion as hf
@@ -77,14 +78,56 @@ def test_queries_outside_the_hull_are_dropped_and_one_view_changes_nothing():
     assert keep1.all() and np.array_equal(moved, means) and np.all(ratio == 1)
 
 
-def test_interval_search_matches_its_slow_twin():
-    T, K, fg = _sphere_views(5, size=32)
-    o, d = _foreground_rays(T[1], K[1], fg[1])
+def _cut_by_the_frame(n_views: int = 6, size: int = 64):
+    """:func:`_sphere_views` with view 1's principal point moved so the frame cuts the sphere's left side."""
+    T, K, fg = _sphere_views(n_views, size)
+    K = K.copy()
+    K[1, 0, 2] -= 0.45 * size  # the sphere's image moves left, past the frame's edge
+    uv = np.stack(np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5), -1).reshape(-1, 2)
+    rays = np.c_[(uv - K[1, :2, 2]) / np.diag(K[1])[:2], np.ones(len(uv))] @ T[1, :3, :3].T
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    o1 = T[1, :3, 3]
+    b = rays @ o1
+    fg = fg.copy()
+    fg[1] = (b * b - (o1 @ o1 - R_SPHERE**2) > 0).reshape(size, size)
+    assert fg[1][:, 0].any()  # the frame cuts it
+    return T, K, fg
+
+
+def test_a_view_whose_frame_cuts_the_object_does_not_carve_it_there():
+    """View 1's principal point is moved so part of the sphere falls outside its image: the part it does not
+    see keeps its surface (the cut mask extends beyond the frame), and a mask that is background everywhere,
+    its border included, still carves everything."""
+    T, K, fg = _cut_by_the_frame()
+    size = fg.shape[1]
+    o, d = _foreground_rays(T[0], K[0], fg[0])
+    bb = d @ o
+    t_true = -bb - np.sqrt(np.maximum(bb * bb - (o @ o - R_SPHERE**2), 0))
+    means = o + t_true[:, None] * d
+    moved, keep, _ = hf.fuse_into_hull(means, np.zeros(len(d), int), T, K, fg, hf.HullFusionConfig(mode="entry"))
+    cam1 = frames.transform_points(frames.invert_rigid(T[1]), means)
+    u1 = K[1, 0, 0] * cam1[:, 0] / cam1[:, 2] + K[1, 0, 2]
+    unseen = u1 < 0  # surface points outside view 1's image
+    assert unseen.sum() > 50
+    assert keep[unseen].mean() > 0.9
+    r = np.linalg.norm(moved[keep & unseen], axis=1)
+    assert np.median(np.abs(r - R_SPHERE)) < 2 * R_SPHERE / size * 4
+    fg_bg = fg.copy()
+    fg_bg[1] = False  # the same view now says background everywhere, its border too: everything is carved
+    _, keep_bg, _ = hf.fuse_into_hull(means, np.zeros(len(d), int), T, K, fg_bg, hf.HullFusionConfig(mode="entry"))
+    assert keep_bg.mean() < 0.1
+
+
+@pytest.mark.parametrize("views", ["orbit", "cut by the frame"])
+def test_interval_search_matches_its_slow_twin(views):
+    T, K, fg = _sphere_views(5, size=32) if views == "orbit" else _cut_by_the_frame(5, size=32)
+    src = 1 if views == "orbit" else 0  # the rays' own view (with the cut: the view the cut view sees across)
+    o, d = _foreground_rays(T[src], K[src], fg[src])
     d = d[::7]
     origins = np.repeat(o[None], len(d), 0)
     t0 = np.full(len(d), 0.6)
     t1 = np.full(len(d), 3.0)
-    own = np.ones(len(d), int)
+    own = np.full(len(d), src)
     e_ref, x_ref, h_ref = hf.ray_hull_interval_reference(origins, d, t0, t1, T, K, fg, own)
     tol = 2 * (3.0 - 0.6) / 4000
     # a fine first pass finds the same first interval on every ray
