@@ -145,6 +145,8 @@ class ReconOutput:
     query_rgb: Tensor  # [B, Q*G, 3]
     points_shared: Tensor | None = None  # [B, V, H, W, 3] every pixel in view 0's frame (shared_points models)
     shared_confidence: Tensor | None = None  # [B, V, H, W] >= 1, confidence of points_shared
+    K_model_px: Tensor | None = None  # [B, V, 3, 3] given intrinsics on the H x W grid (with_intrinsics); None: the
+    # network's own (fx = fy = focal_frac x W, principal point at the centre)
 
     @property
     def fg_prob(self) -> Tensor:  # [B, V, H, W]
@@ -528,6 +530,29 @@ def with_poses(out: ReconOutput, cam0_from_cam: Tensor) -> ReconOutput:
     return dataclasses.replace(
         out, points_cam0=points, normals_cam0=normals, pixel_quats_wxyz=quats, cam0_from_cam=cam0_from_cam
     )
+
+
+def with_intrinsics(out: ReconOutput, K_model_px: Tensor) -> ReconOutput:
+    """``out`` seen through given intrinsics [B, V, 3, 3] on its H x W grid instead of the network's own.
+
+    Each own-frame point keeps the pixel position it projects to under the network's intrinsics, and its depth
+    is multiplied by the ratio of the given focal to the network's: what the network reads as a near object
+    under its wide field of view is the same object farther away under a narrower one (a crop or a zoom), so
+    the object keeps its size. Gaussian scales therefore stay, and so does each pixel's footprint. The
+    own-frame normals and rotations are kept (the change of ray direction with a moved principal point is
+    not applied to them). Call :func:`with_poses` afterwards to recompose the view-0-frame outputs."""
+    K = K_model_px.to(out.points_own.device, out.points_own.dtype)
+    W = out.points_own.shape[-2]
+    f_net = (out.focal_frac * W)[..., None, None]  # [B, V, 1, 1]
+    p = out.points_own
+    z = p[..., 2].clamp_min(1e-6)
+    u = f_net * p[..., 0] / z + W / 2  # the pixel each point projects to under the network's intrinsics
+    v = f_net * p[..., 1] / z + out.points_own.shape[-3] / 2
+    fx, fy = K[..., 0, 0][..., None, None], K[..., 1, 1][..., None, None]
+    cx, cy = K[..., 0, 2][..., None, None], K[..., 1, 2][..., None, None]
+    z_new = p[..., 2] * fx / f_net
+    points = torch.stack([(u - cx) / fx * z_new, (v - cy) / fy * z_new, z_new], -1)
+    return dataclasses.replace(out, points_own=points, focal_frac=K[..., 0, 0] / W, K_model_px=K)
 
 
 def pixel_gaussian_set(

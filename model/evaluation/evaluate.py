@@ -77,8 +77,9 @@ class EvalConfig:
     seed: int = 0
     """Seed of the view permutations and point sampling."""
     oracle_poses: bool = False
-    """Give the reconstructor the ground-truth relative poses (known-pose mode, hull fusion): an upper
-    bound that separates what the per-view geometry and the fusion can do from pose estimation."""
+    """Give the reconstructor the ground-truth cameras, relative poses and intrinsics (known-pose mode, hull
+    fusion): an upper bound that separates what the per-view geometry and the fusion can do from pose
+    estimation."""
     reconstruct: Annotated[ReconstructConfig, tyro.conf.arg(name="", prefix_name=False)] = ReconstructConfig()
     """The reconstruction's settings (its flags unprefixed: ``--checkpoint``, ``--reference``, ...); its
     ``outputs``, ``poses`` and ``pose_scale`` are not used here (``--oracle-poses`` gives the poses)."""
@@ -119,7 +120,7 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
     meta = json.loads((obj_dir / "meta.json").read_text()) if (obj_dir / "meta.json").is_file() else {}
     size = rec.model_config.image_size
     obj = load_object(obj_dir, DataConfig(image_size=size))
-    _, files = dataset_format.read_cameras(obj_dir)
+    cams, files = dataset_format.read_cameras(obj_dir)
     mesh = _gt_mesh(obj_dir, meta)
     rng = np.random.default_rng([cfg.seed, zlib.crc32(obj.uid.encode()), 1])
     gt_pts, gt_nrm = M.sample_mesh_points(mesh, cfg.points, rng)
@@ -132,7 +133,8 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         ids = [int(i) for i in order[:n]]
         t0 = time.perf_counter()
         given = frames.ref_from_cam(obj.world_from_cam[ids[0]], obj.world_from_cam[ids]) if cfg.oracle_poses else None
-        result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given)
+        given_K = np.stack([cams[i].K_px for i in ids]) if cfg.oracle_poses else None  # the whole camera is known
+        result = rec.reconstruct([obj_dir / files[i]["rgb"] for i in ids], cam0_from_cam=given, K_px=given_K)
         t_rec = time.perf_counter() - t0
         # --- alignment from the reference view's per-pixel correspondences, refined by ICP on the merged samples
         ref = result.reference_view  # the output frame's view (consensus choice; 0 with --reference first)

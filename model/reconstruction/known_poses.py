@@ -9,6 +9,9 @@ views are carved against each other's silhouettes, and every added view adds sur
   ``transforms.json`` (OpenGL camera-to-world ``transform_matrix``) and matches every input image to one view
   by file path: a relative path in the file resolves against the file's folder; an image whose resolved path
   is not listed matches by file name when exactly one view has that name.
+* :func:`read_intrinsics` reads the same file's intrinsics (``cameras.json``'s ``K``, ``transforms.json``'s
+  ``fl_x`` / ``fl_y`` / ``cx`` / ``cy``) where it gives them for every image, scaled to each image's size;
+  the reconstruction then projects through them instead of the network's own camera (a crop or another lens).
 * :func:`relative_poses` turns them into ``cam0_from_cam`` (view 0's OpenCV frame, the output frame).
 * The model predicts geometry at the scale of its training objects (largest side 1), so poses in those units
   (``--pose-scale 1``, the default) fit as they are; poses in other units take a known factor
@@ -41,8 +44,36 @@ from polysense.model.reconstruction.silhouette import silhouette_cost
 
 def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
     """``world_from_cam`` [V,4,4] (OpenCV) of each image in ``image_paths``, read from ``poses_path``."""
+    return np.stack([v.world_from_cam for v in matched_views(poses_path, image_paths)])
+
+
+def read_intrinsics(
+    poses_path: str | os.PathLike, image_paths: Sequence[str | os.PathLike], image_sizes: Sequence[tuple[int, int]]
+) -> np.ndarray | None:
+    """``K_px`` [V,3,3] of each image (its own pixels) from ``poses_path``, or None when the file gives no
+    intrinsics for some image. ``image_sizes``: (width, height) of each image; a file's K for another size
+    is scaled to it, and one of another aspect ratio is an InputError naming the file and the image."""
+    out = []
+    for view, img, (w, h) in zip(matched_views(poses_path, image_paths), image_paths, image_sizes):
+        cam = view.camera
+        if cam is None:
+            return None
+        sx, sy = w / cam.width, h / cam.height
+        if abs(sx - sy) > 0.01 * max(sx, sy):
+            raise InputError(
+                f"{poses_path}: the camera of {img} is {cam.width}x{cam.height} px, the image {w}x{h} "
+                "(another aspect ratio: the intrinsics do not fit it)"
+            )
+        out.append(frames.scale_K(cam.K_px, sx, sy))
+    return np.stack(out)
+
+
+def matched_views(poses_path: str | os.PathLike, image_paths: Sequence[str | os.PathLike]) -> list:
+    """The :class:`~polysense.core.dataset_format.CameraView` of each image in ``image_paths`` (matched by
+    resolved path, then by file name when exactly one view has it), its pose checked to be rigid."""
     path = Path(poses_path)
-    views = [(v.image, v.world_from_cam) for v in dataset_format.read_camera_file(path)]
+    cviews = dataset_format.read_camera_file(path)
+    views = [(v.image, v.world_from_cam) for v in cviews]
     for name, T in views:
         if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
             raise InputError(f"{path}: the pose of {name or 'a view'} is not a finite 4x4 rigid transform")
@@ -64,8 +95,8 @@ def read_world_from_cam(poses_path: str | os.PathLike, image_paths: Sequence[str
                 why = "no view" if not hits else f"{len(hits)} views"
                 raise InputError(f"{path}: {why} for image {img} (matched by path, then by file name)")
             k = hits[0]
-        out.append(views[k][1])
-    return np.stack(out)
+        out.append(cviews[k])
+    return out
 
 
 def relative_poses(world_from_cam: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from polysense.core import dataset_format
+from polysense.core.image_io import load_image
 from polysense.model import checkpoint as ckpt
 from polysense.model.gaussians import GaussianSet
 from polysense.model.reconstruction import known_poses
@@ -118,8 +119,8 @@ def reconstruct_files(
     from file lists; see :meth:`Reconstructor.reconstruct`); their files are listed in cameras.json and the report.
 
     ``config``: every setting (None: ``reconstructor``'s, or the defaults); ``config.outputs`` says which files,
-    ``config.poses`` / ``config.pose_scale`` give known poses (model/reconstruction/known_poses.py) instead of the
-    registration. ``reconstructor``: an already loaded network to use (with ``config``'s settings when both are
+    ``config.poses`` / ``config.pose_scale`` give known poses (model/reconstruction/known_poses.py; with the
+    file's intrinsics where it gives them for every image) instead of the registration. ``reconstructor``: an already loaded network to use (with ``config``'s settings when both are
     given: :meth:`Reconstructor.with_config`). ``report.json`` records the config."""
     if config is None:
         config = reconstructor.config if reconstructor is not None else ReconstructConfig()
@@ -135,12 +136,17 @@ def reconstruct_files(
     timings["load_model"] = time.perf_counter() - t0
     progress("load_model", 1.0)
     world_from_cam = None if poses is None else known_poses.read_world_from_cam(poses, image_paths)
+    K_px = None
+    if poses is not None:  # the file's intrinsics too, where it gives them for every image
+        sizes = [load_image(p)[0].shape[1::-1] for p in image_paths]
+        K_px = known_poses.read_intrinsics(poses, image_paths, sizes)
     result = rec.reconstruct(
         [Path(p) for p in image_paths],
         progress,
         None if world_from_cam is None else known_poses.relative_poses(world_from_cam),
         config.fitted_pose_scale,
         sensors,
+        K_px,
     )
     sensor_files = [_sensor_files(s) for s in (sensors or [None] * len(image_paths))]
     timings.update(result.timings_s)

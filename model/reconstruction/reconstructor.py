@@ -37,6 +37,7 @@ from polysense.model.network import (
     ReconNet,
     ReconOutput,
     pixel_gaussian_set,
+    with_intrinsics,
     with_poses,
 )
 from polysense.model.reconstruction import known_poses
@@ -136,6 +137,7 @@ class Reconstructor:
         cam0_from_cam: np.ndarray | None = None,
         pose_scale: float | None = 1.0,
         sensors: Sequence[ViewSensors | None] | None = None,
+        K_px: np.ndarray | None = None,
     ) -> Result:
         """Reconstruct from these images; forgets earlier views. The output frame is the reference view's (see
         the ``reference`` attribute; the first image with ``reference="first"`` or given poses).
@@ -145,6 +147,9 @@ class Reconstructor:
         ground-truth-pose upper bound (``--oracle-poses``). ``pose_scale`` multiplies their translations:
         1.0 when they are in the dataset's units (normalized objects, largest side 1: the model predicts at
         that scale), None to fit it (:func:`polysense.model.reconstruction.known_poses.fit_translation_scale`).
+        ``K_px`` [V,3,3] (optional, with ``cam0_from_cam``): the cameras' intrinsics in each image's own pixels;
+        they replace the network's focal and centred principal point (:func:`polysense.model.network.with_intrinsics`),
+        so hull fusion and the hull fill project through the true cameras (a crop, a zoom, another lens).
 
         ``sensors``: one :class:`~polysense.model.reconstruction.views.ViewSensors` per image (same order) for a
         sensor checkpoint (:attr:`sensors`): every view needs the inputs of every sensor it reads, else
@@ -153,7 +158,7 @@ class Reconstructor:
         if len(images) == 0:
             raise ValueError("model/reconstruction/reconstruct.py: reconstruct needs at least one image")
         self.views = []
-        return self.add_views(images, progress, cam0_from_cam, pose_scale, sensors)
+        return self.add_views(images, progress, cam0_from_cam, pose_scale, sensors, K_px)
 
     def add_views(
         self,
@@ -162,13 +167,16 @@ class Reconstructor:
         cam0_from_cam: np.ndarray | None = None,
         pose_scale: float | None = 1.0,
         sensors: Sequence[ViewSensors | None] | None = None,
+        K_px: np.ndarray | None = None,
     ) -> Result:
         """Add views and return the updated reconstruction (view 0 stays the reference frame).
 
         The network attends jointly over all views, so it reruns on every view so far; merging then runs on
-        the new pixel set. ``cam0_from_cam``: known poses of *all* views so far; ``sensors``: those of the new
-        ``images`` (see :meth:`reconstruct`).
+        the new pixel set. ``cam0_from_cam`` (and ``K_px``): known poses (and intrinsics) of *all* views so far;
+        ``sensors``: those of the new ``images`` (see :meth:`reconstruct`).
         """
+        if K_px is not None and cam0_from_cam is None:
+            raise ValueError("model/reconstruction/reconstructor.py: K_px (known intrinsics) needs cam0_from_cam")
         progress = progress or (lambda stage, frac: None)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -189,10 +197,30 @@ class Reconstructor:
             order = self._consensus_order()
             timings["reference_view"] = time.perf_counter() - t0
             progress("reference_view", 1.0)
-        result, info = self._add_joint([self.views[i] for i in order], progress, timings, cam0_from_cam, pose_scale)
+        network_views = [self.views[i] for i in order]
+        K_model = None
+        if K_px is not None:
+            K_px = np.asarray(K_px, np.float64)
+            if K_px.shape != (len(order), 3, 3) or not np.isfinite(K_px).all():
+                raise ValueError(
+                    f"model/reconstruction/reconstructor.py: K_px must be finite [{len(order)}, 3, 3], got {K_px.shape}"
+                )
+            K_model = self._model_grid_K(K_px[order], network_views)
+        result, info = self._add_joint(network_views, progress, timings, cam0_from_cam, pose_scale, K_model)
         # the one permutation back: network row k is input order[k]
         self.alignment_info = [{**rec, "view": int(order[rec["view"]])} for rec in info]
         return self._in_input_order(result, order)
+
+    def _model_grid_K(self, K_px: np.ndarray, views: list[PreparedView]) -> np.ndarray:
+        """Intrinsics [V,3,3] of the images (their own pixels) on the network's grid: padded to the square, then
+        resized (the inverse of what :meth:`_result` does to put the cameras back on the images)."""
+        S = self.cfg.image_size
+        return np.stack(
+            [
+                frames.scale_K(frames.crop_K(K, -pv.pad_left, -pv.pad_top), S / pv.side, S / pv.side)
+                for K, pv in zip(K_px, views)
+            ]
+        )
 
     def _consensus_order(self) -> np.ndarray:
         """Network order with the consensus reference first (the others keep their input order)."""
@@ -248,14 +276,18 @@ class Reconstructor:
         timings: dict[str, float],
         cam0_from_cam: np.ndarray | None,
         pose_scale: float | None,
+        K_model: np.ndarray | None = None,
     ) -> tuple[Result, list[dict]]:
-        """The joint path of :meth:`add_views` on ``views`` in network order (the reference first). Returns the
-        result and the per-view placement records, both in network order."""
+        """The joint path of :meth:`add_views` on ``views`` in network order (the reference first); ``K_model``:
+        given intrinsics on the network's grid (:meth:`_model_grid_K`). Returns the result and the per-view
+        placement records, both in network order."""
         v = len(views)
         t0 = time.perf_counter()
         progress("network", 0.0)
         with torch.inference_mode():
             out = self.model(self._network_input(views))
+            if K_model is not None:
+                out = with_intrinsics(out, torch.from_numpy(K_model)[None])
         timings["network"] = time.perf_counter() - t0
         progress("network", 1.0)
         info: list[dict] = []
@@ -574,7 +606,11 @@ def _pose_scale(out: ReconOutput, cam0_from_cam: np.ndarray) -> tuple[float, flo
 
 
 def model_intrinsics(out: ReconOutput, item: int = 0) -> np.ndarray:
-    """Predicted K [V, 3, 3] at the network's pixel grid (fx = fy = focal_frac x width, centred principal point)."""
+    """K [V, 3, 3] at the network's pixel grid: the given intrinsics (``out.K_model_px``, from
+    :func:`polysense.model.network.with_intrinsics`), else the predicted ones (fx = fy = focal_frac x width,
+    centred principal point)."""
+    if out.K_model_px is not None:
+        return out.K_model_px[item].double().cpu().numpy()
     S = out.points_own.shape[-2]
     focal = out.focal_frac[item].double().cpu().numpy() * S
     return np.stack([np.array([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1.0]]) for f in focal])

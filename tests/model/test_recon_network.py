@@ -18,6 +18,7 @@ from polysense.model.network import (
     procrustes_cam0_from_cam,
     quat_wxyz_to_matrix,
     surfel_quats_wxyz,
+    with_intrinsics,
     with_poses,
 )
 from polysense.model.training.train import preset
@@ -190,6 +191,36 @@ def test_view0_frame_outputs_are_the_own_frame_ones_moved_by_the_pose(rng):
     R_own = quat_wxyz_to_matrix(out.pixel_quats_own_wxyz[0, 1].reshape(-1, 4))
     torch.testing.assert_close(R_g, T[0, 1, :3, :3] @ R_own, atol=1e-5, rtol=0)
     torch.testing.assert_close(moved.query_means, out.query_means)  # queries live in view 0's frame
+
+
+def test_given_intrinsics_keep_each_point_on_its_pixel_and_the_object_its_size():
+    """with_intrinsics: the network's own K changes nothing; a K twice as long and shifted keeps every point
+    projecting to the same pixel (under the new K) at twice the depth, with the same lateral spacing."""
+    m = tiny_model()
+    s = m.cfg.image_size
+    with torch.no_grad():
+        out = m(torch.rand(1, 2, 3, s, s))
+    f = out.focal_frac[0] * s  # [V]
+    K_own = torch.zeros(1, 2, 3, 3)
+    K_own[0, :, 0, 0] = K_own[0, :, 1, 1] = f
+    K_own[0, :, 0, 2] = K_own[0, :, 1, 2] = s / 2
+    K_own[0, :, 2, 2] = 1
+    same = with_intrinsics(out, K_own)
+    torch.testing.assert_close(same.points_own, out.points_own, atol=1e-5, rtol=1e-5)
+    K_new = K_own.clone()
+    K_new[0, :, 0, 0] *= 2
+    K_new[0, :, 1, 1] *= 2
+    K_new[0, :, 0, 2] += 5.0  # principal point moved (a crop)
+    new = with_intrinsics(out, K_new)
+    torch.testing.assert_close(new.points_own[..., 2], 2 * out.points_own[..., 2])
+
+    def pixels(points, K):
+        return (points[..., :2] / points[..., 2:]) * K[0, :, None, None, [0, 1], [0, 1]] + K[0, :, None, None, :2, 2]
+
+    torch.testing.assert_close(pixels(new.points_own[0], K_new), pixels(out.points_own[0], K_own), atol=1e-3, rtol=0)
+    spacing = lambda p: (p[0, :, :, 1:, :2] - p[0, :, :, :-1, :2]).abs().mean()  # noqa: E731
+    torch.testing.assert_close(spacing(new.points_own), spacing(out.points_own), atol=1e-5, rtol=1e-4)
+    assert new.K_model_px is not None and torch.equal(new.focal_frac, K_new[..., 0, 0] / s)
 
 
 def test_background_difference_is_zero_on_the_border_colour():

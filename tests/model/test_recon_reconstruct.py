@@ -286,6 +286,35 @@ def test_mesh_fuses_only_the_placed_views(setup, monkeypatch):
     assert result_mesh(one) == 1
 
 
+def test_given_intrinsics_come_back_as_the_cameras_and_need_given_poses(setup):
+    """Known cameras: the intrinsics given in each image's pixels are the Result's cameras (the round trip through
+    the network's padded, resized grid), a crop's K moves the fused points; K without poses is refused."""
+    from polysense.core import dataset_format
+    from polysense.model.reconstruction import known_poses
+
+    root, path = setup
+    obj = root / "fake-box-000"
+    imgs = [obj / "rgb" / f"{i:04d}.png" for i in range(3)]
+    model, _ = ckpt.load_model(path)
+    cams, _ = dataset_format.read_cameras(obj)
+    T = known_poses.relative_poses(np.stack([c.world_from_cam for c in cams]))
+    K = np.stack([c.K_px for c in cams]).copy()
+    K[:, 0, 0] *= 1.3
+    K[:, 1, 1] *= 1.3
+    K[1, 0, 2] += 3.0
+    rec = Reconstructor(model=model, config=ReconstructConfig(merge=False))
+    res = rec.reconstruct(imgs, cam0_from_cam=T, K_px=K)
+    for k, cam in enumerate(res.cameras):
+        np.testing.assert_allclose(cam.K_px, K[k], atol=1e-9)
+    plain = rec.reconstruct(imgs, cam0_from_cam=T)
+    assert not np.allclose(plain.cameras[1].K_px, K[1])
+    assert not torch.allclose(res.pixel_gaussians.means, plain.pixel_gaussians.means)
+    with pytest.raises(ValueError, match="needs cam0_from_cam"):
+        rec.reconstruct(imgs, K_px=K)
+    with pytest.raises(ValueError, match="K_px must be finite"):
+        rec.reconstruct(imgs, cam0_from_cam=T, K_px=K[:2])
+
+
 def test_hull_fill_adds_hull_surface_only_with_given_poses(setup):
     """Given poses: the visual hull's surface away from the fused Gaussians gets fill Gaussians (view_index -1 at
     the fill's opacity, every one inside each view's predicted silhouette); pose-free or disabled: none."""
@@ -298,8 +327,17 @@ def test_hull_fill_adds_hull_surface_only_with_given_poses(setup):
     obj = root / "fake-box-000"
     imgs = [obj / "rgb" / f"{i:04d}.png" for i in range(3)]
     model, _ = ckpt.load_model(path)
-    with torch.no_grad():  # every pixel foreground, so that each view votes
+    with torch.no_grad():  # every pixel foreground, so that each view votes ...
         model.pixel_out.bias[7] = 3.0
+    network = model.forward
+
+    def framed_object(x):  # ... but the frame's edge, so that the hull is bounded (the object is in frame)
+        out = network(x)
+        fg = out.fg_logit.clone()
+        fg[..., :2, :] = fg[..., -2:, :] = fg[..., :, :2] = fg[..., :, -2:] = -10.0
+        return dataclasses.replace(out, fg_logit=fg)
+
+    model.forward = framed_object
     cams, _ = dataset_format.read_cameras(obj)
     T = known_poses.relative_poses(np.stack([c.world_from_cam for c in cams]))
     cfg = ReconstructConfig(merge=False, hull_fill=HullFillConfig(max_gap_voxels=1e9))

@@ -6,8 +6,8 @@ predictions.
 * ``pixel``: the same run's unmerged pixel-aligned + query Gaussians, as ``polysense reconstruct --no-merge``
   writes them: opacity >= 0.02, views the model does not place left out (``polysense eval``'s "pixel"
   column keeps every view's);
-* ``polysense-oracle``: the merged Gaussians with the ground-truth relative poses given (``cam0_from_cam``;
-  ``polysense eval --oracle-poses``); its strict frame is view 0's ground-truth camera at scale 1 (the poses
+* ``polysense-oracle``: the merged Gaussians with the ground-truth cameras given (relative poses
+  ``cam0_from_cam`` and intrinsics ``K_px``; ``polysense eval --oracle-poses``); its strict frame is view 0's ground-truth camera at scale 1 (the poses
   fix it), not a similarity fitted on the reference view's pixels;
 * ``hull``: the visual hull (:mod:`.visual_hull`) of the model's predicted masks (foreground probability > 0.5,
   at the model's pixel grid and predicted intrinsics) with its estimated poses (``Result.cam0_from_cam``: the
@@ -235,8 +235,8 @@ class PolysenseRunner:
         given = np.stack([c0w @ T for T in np.asarray(views.world_from_cam, np.float64)])
         rec, images = self.reconstructor, self._images(views)
         t0 = time.perf_counter()
-        result = rec.reconstruct(images, cam0_from_cam=given)
+        result = rec.reconstruct(images, cam0_from_cam=given, K_px=np.asarray(views.K_px, np.float64))
         wall = time.perf_counter() - t0
-        out = self._output(result, result.gaussians, views, wall, "reconstruct wall time (poses given)", 3)
+        out = self._output(result, result.gaussians, views, wall, "reconstruct wall time (cameras given)", 3)
         # view 0's given camera and the poses' units fix the frame: no pixel similarity is fitted (strict_score)
         return dataclasses.replace(out, reference_pixel_points=None)
