@@ -43,6 +43,24 @@ def test_both_formats_give_the_opencv_poses_and_match_by_path_or_name(tmp_path):
     np.testing.assert_allclose(want[0] @ rel[2], want[2], atol=1e-12)
 
 
+def test_intrinsics_come_from_either_format_scaled_to_the_image(tmp_path):
+    cams = _cameras()
+    imgs = _write_both(tmp_path, cams)
+    for name in ("cameras.json", "transforms.json"):
+        got = kp.read_intrinsics(tmp_path / name, [imgs[1], imgs[0]], [(64, 64), (128, 128)])
+        np.testing.assert_allclose(got[0], cams[1].K_px, atol=1e-9)
+        np.testing.assert_allclose(got[1], frames.scale_K(cams[0].K_px, 2.0, 2.0), atol=1e-9)  # a 2x larger image
+        with pytest.raises(ValueError, match=rf"{name}: the camera of .*0000.png is 64x64 px, the image 128x64"):
+            kp.read_intrinsics(tmp_path / name, [imgs[0]], [(128, 64)])
+    data = json.loads((tmp_path / "transforms.json").read_text())
+    for f in data["frames"]:
+        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h"):
+            f.pop(key, None)
+            data.pop(key, None)
+    (tmp_path / "poses_only.json").write_text(json.dumps(data))
+    assert kp.read_intrinsics(tmp_path / "poses_only.json", imgs, [(64, 64)] * 3) is None
+
+
 def test_bad_poses_files_are_named(tmp_path):
     imgs = _write_both(tmp_path, _cameras())
     with pytest.raises(ValueError, match=r"cameras.json: no view for image .*0009.png"):
