@@ -143,13 +143,18 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         fg0 = np.isfinite(gt_d0)
         gt_corr = frames.depth_z_to_points_world(np.where(fg0, gt_d0, 0.0), obj.K_px[v0], obj.world_from_cam[v0])[fg0]
         pred_corr = result.output.points_cam0[0, 0].double().cpu().numpy()[fg0]
-        merged_pts, merged_nrm = M.sample_gaussian_points(result.gaussians, cfg.points, rng)
-        sim = (
-            M.align_prediction(pred_corr, gt_corr, merged_pts, gt_pts)
-            if fg0.sum() >= 3
-            else M.align_without_correspondences(merged_pts, gt_pts)
-        )
         ok = np.isfinite(pred_corr).all(1)
+        empty = len(result.gaussians) == 0  # e.g. masks that disagree carve every Gaussian away: scored as F 0
+        if empty:
+            merged_pts = merged_nrm = None
+            sim = M.umeyama(pred_corr[ok], gt_corr[ok]) if ok.sum() >= 3 else np.eye(4)
+        else:
+            merged_pts, merged_nrm = M.sample_gaussian_points(result.gaussians, cfg.points, rng)
+            sim = (
+                M.align_prediction(pred_corr, gt_corr, merged_pts, gt_pts)
+                if fg0.sum() >= 3
+                else M.align_without_correspondences(merged_pts, gt_pts)
+            )
         if cfg.oracle_poses:  # the output frame is view 0's given camera, in the poses' units: nothing to fit
             strict_sim = np.asarray(obj.world_from_cam[ids[0]], np.float64)
         else:  # no ICP: the strict score
@@ -174,7 +179,11 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         has_mesh = pred_mesh is not None and len(pred_mesh.faces) > 0
         clouds = {"merged": merged_pts, "pixel": M.sample_gaussian_points(pixel, cfg.points, rng)[0] if len(pixel) else None,
                   "mesh": M.sample_mesh_points(pred_mesh, cfg.points, rng)[0] if has_mesh else None}  # fmt: skip
+        rec_out["merged_empty"] = empty
         for name, pts in clouds.items():
+            if name == "merged" and empty:  # nothing came out: a failure, counted in every mean as F 0
+                rec_out[name], rec_out[f"{name}_strict"] = missing_output_scores(), missing_output_scores()
+                continue
             if pts is None:
                 rec_out[name] = rec_out[f"{name}_strict"] = None
                 continue
@@ -184,11 +193,12 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
                 if strict_sim is None
                 else M.chamfer_fscore(M.apply_similarity(strict_sim, pts), gt_pts, object_size)
             )
-        rec_out["merged"].update(
-            M.normal_stats(
-                M.cloud_normal_errors_deg(M.apply_similarity(sim, merged_pts), merged_nrm @ rot.T, gt_pts, gt_nrm)
+        if not empty:
+            rec_out["merged"].update(
+                M.normal_stats(
+                    M.cloud_normal_errors_deg(M.apply_similarity(sim, merged_pts), merged_nrm @ rot.T, gt_pts, gt_nrm)
+                )
             )
-        )
         # --- per-pixel normals, depth, cameras
         errs, depth_rows = [], []
         for k, vi in enumerate(ids):
@@ -223,6 +233,15 @@ def evaluate_object(rec, obj_dir: Path, view_counts: tuple[int, ...], cfg: EvalC
         }
         records.append(rec_out)
     return records
+
+
+def missing_output_scores(taus: tuple[float, ...] = M.DEFAULT_TAUS) -> dict:
+    """The scores of an empty output: precision, recall and F 0 at every tau, distances undefined (None: means
+    of F count the failure as 0, means of distances leave it out)."""
+    out = {"chamfer": None, "accuracy": None, "completeness": None, "normal_mean_deg": None}
+    for tau in taus:
+        out.update({f"precision@{tau:g}": 0.0, f"recall@{tau:g}": 0.0, f"fscore@{tau:g}": 0.0})
+    return out
 
 
 def _mean(vals) -> float | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -109,6 +110,34 @@ def test_oracle_poses_give_zero_pose_errors(dataset, tmp_path):
         assert r["camera"]["rotation_error_deg_mean"] < 0.01  # float32 round trip through the network output
         assert np.isfinite(r["camera"]["registration_error"])
         assert r["strict_alignment"] == "view 0's given camera"  # the poses fix the frame: nothing is fitted
+
+
+def test_an_empty_reconstruction_scores_zero_instead_of_stopping_the_eval(dataset, tmp_path):
+    """Known cameras whose masks disagree can carve every Gaussian away: that run is a failure with F 0 in the
+    means (not a crash, not a run left out of them)."""
+    torch.manual_seed(0)
+    rec = Reconstructor(model=ReconNet(preset("tiny").model))
+    real = rec.reconstruct
+
+    def carve_everything(images, *args, **kwargs):
+        result = real(images, *args, **kwargs)
+        if len(images) == 4:
+            return dataclasses.replace(
+                result, gaussians=result.gaussians.index(torch.zeros(len(result.gaussians), dtype=torch.bool))
+            )
+        return result
+
+    rec.reconstruct = carve_everything
+    cfg = EvalConfig(
+        dataset=dataset, out=tmp_path / "ev", view_counts=(2, 4), points=2048, oracle_poses=True,
+        reconstruct=ReconstructConfig(mesh=MeshConfig(resolution=32)),
+    )  # fmt: skip
+    out = run_eval(cfg, reconstructor=rec)
+    four = [r for r in out["records"] if r["views"] == 4]
+    assert four and all(r["merged_empty"] and r["merged_strict"]["fscore@0.05"] == 0.0 for r in four)
+    assert out["by_views"]["4"]["merged_strict_fscore@0.05"] == 0.0
+    assert out["by_views"]["2"]["merged_strict_fscore@0.05"] > 0.0
+    json.loads((tmp_path / "ev" / "eval.json").read_text())  # strict JSON
 
 
 def test_diagnose_views_table(dataset, tmp_path):
