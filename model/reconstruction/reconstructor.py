@@ -343,7 +343,14 @@ class Reconstructor:
         given = cam0_from_cam is not None
         if fuse:
             kept = pixel_set.index(hull_keep)
-            if self.config.hull_fill.enabled:
+            if int((kept.opacities >= UNMERGED_MIN_OPACITY).sum()) < _MIN_VOTING_PIXELS:
+                # predicted masks that disagree carved every Gaussian away: the views' own geometry instead of
+                # nothing (what the pose-free path gives: the reference view and the query Gaussians)
+                trusted = np.zeros(v, bool)
+                trusted[0] = True
+                kept = _trusted_only(pixel_set, trusted)
+                info = [{**rec, "hull_fusion": "carved everything: the reference view alone"} for rec in info]
+            elif self.config.hull_fill.enabled:
                 t1 = time.perf_counter()
                 kept = GaussianSet.cat([kept, self._hull_fill(kept, voting)])
                 timings["hull_fill"] = time.perf_counter() - t1

@@ -315,6 +315,34 @@ def test_given_intrinsics_come_back_as_the_cameras_and_need_given_poses(setup):
         rec.reconstruct(imgs, cam0_from_cam=T, K_px=K[:2])
 
 
+def test_masks_that_carve_everything_away_leave_the_reference_view_not_nothing(setup):
+    """Known poses with predicted masks that miss each other (each view's foreground a different corner): hull
+    fusion keeps no Gaussian, and the output falls back to the reference view's geometry, the other views marked
+    unplaced."""
+    from polysense.core import dataset_format
+    from polysense.model.reconstruction import known_poses
+
+    root, path = setup
+    obj = root / "fake-box-000"
+    imgs = [obj / "rgb" / f"{i:04d}.png" for i in range(3)]
+    model, _ = ckpt.load_model(path)
+    network = model.forward
+
+    def wrong_mask(x):
+        out = network(x)
+        fg = torch.full_like(out.fg_logit, -10.0)
+        fg[:, 0, 2:6, 2:6] = fg[:, 1, 2:6, -6:-2] = fg[:, 2, -6:-2, 2:6] = 10.0  # 16 pixels each: enough to vote
+        return dataclasses.replace(out, fg_logit=fg)
+
+    model.forward = wrong_mask
+    cams, _ = dataset_format.read_cameras(obj)
+    T = known_poses.relative_poses(np.stack([c.world_from_cam for c in cams]))
+    res = Reconstructor(model=model).reconstruct(imgs, cam0_from_cam=T)
+    assert len(res.gaussians) > 0
+    assert res.view_trusted.tolist() == [True, False, False]
+    assert (res.gaussians.view_index <= 0).all()  # the reference view's Gaussians and the queries only
+
+
 def test_hull_fill_adds_hull_surface_only_with_given_poses(setup):
     """Given poses: the visual hull's surface away from the fused Gaussians gets fill Gaussians (view_index -1 at
     the fill's opacity, every one inside each view's predicted silhouette); pose-free or disabled: none."""
