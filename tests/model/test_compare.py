@@ -82,7 +82,7 @@ def test_polysense_methods_run_and_share_one_reconstruction(dataset, tmp_path, o
         want = "reference_camera" if r["method"] == "polysense-oracle" else "pixels"
         assert r["alignment"]["method"] == want and r["strict"] is not None
     assert recs["pixel"]["seconds"] <= recs["polysense"]["seconds"]
-    assert "minus" in recs["pixel"]["seconds_note"] and "poses given" in recs["polysense-oracle"]["seconds_note"]
+    assert "minus" in recs["pixel"]["seconds_note"] and "cameras given" in recs["polysense-oracle"]["seconds_note"]
     assert recs["polysense-oracle"]["reference_view"] == 0
 
 
