@@ -54,7 +54,8 @@ class ReconstructConfig:
     cameras (cameras.json); report.json always."""
     poses: Path | None = None
     """Known poses of the images: a polysense cameras.json or a nerfstudio transforms.json (images matched by
-    path, then file name; model/reconstruction/known_poses.py); they replace the registration. None: pose-free."""
+    path, then file name; model/reconstruction/known_poses.py); they replace the registration, and the file's
+    intrinsics, where it gives them for every image, replace the network's camera. None: pose-free."""
     pose_scale: float | Literal["auto"] = 1.0
     """Factor on the given poses' translations: 1 when they are in the dataset's units (normalized objects,
     largest side 1: the model predicts at that scale), a number for other units, or "auto" (fitted to the
