@@ -6,9 +6,10 @@ Stages of :meth:`Reconstructor.add_views`:
    every view reconstructed alone and mirrored; the most self-consistent one becomes the output frame and the
    network's first view);
 2. the network (own-frame geometry per view, poses, query Gaussians), all views jointly;
-3. with given poses (``cam0_from_cam``), every view placed by them and fused into the visual hull of the
-   others' predicted masks (model/reconstruction/hull_fusion.py); without, the reference view and the query
-   Gaussians alone make the output (the other views are *not placed*: the network's relative pose is not
+3. with given poses (``cam0_from_cam``, and intrinsics ``K_px`` where known), every view placed by them and fused
+   into the visual hull of the others' predicted masks (model/reconstruction/hull_fusion.py; should the masks
+   disagree so that nothing is kept, the reference view and the query Gaussians); without, the reference view
+   and the query Gaussians alone make the output (the other views are *not placed*: the network's relative pose is not
    usable, and test-time registration cost F-score and time, docs/probes/pose_free_without_registration.py);
 4. merging (model/reconstruction/merge.py).
 
@@ -349,7 +350,10 @@ class Reconstructor:
                 trusted = np.zeros(v, bool)
                 trusted[0] = True
                 kept = _trusted_only(pixel_set, trusted)
-                info = [{**rec, "hull_fusion": "carved everything: the reference view alone"} for rec in info]
+                info = [
+                    {**rec, "trusted": rec["view"] == 0, "hull_fusion": "carved everything: the reference view alone"}
+                    for rec in info
+                ]
             elif self.config.hull_fill.enabled:
                 t1 = time.perf_counter()
                 kept = GaussianSet.cat([kept, self._hull_fill(kept, voting)])
