@@ -58,13 +58,6 @@ class OrbitPoseConfig:
     pixels each): an azimuth change moves a surface point sideways, an elevation change a little up or down."""
     correlation_channels: int = 32
     """Features are projected (1x1 convolution) to this width and unit-normalized before correlating."""
-    fine_correlation_radius: tuple[int, int] | None = None
-    """A second local correlation on the encoder's first features (half the image resolution, 2 image pixels
-    each), this vertical and horizontal reach in those pixels; None: none. At the last features one pixel is 4
-    image pixels, about the sideways shift of a surface point under a 10-degree azimuth change of a 38-pixel
-    object, so the coarse correlation cannot tell 7 degrees from 14. Its branch (:attr:`OrbitPoseNet.fine_pair`)
-    adds to the pair head's first layer and starts at zero, so weights trained without it load unchanged and
-    give the same readings until it is trained."""
     radius_prior: float = 1.85
     """exp(radius head) multiplies this (the generator's mean camera radius, object units)."""
     elevation_delta_bins: int = 0
@@ -147,15 +140,6 @@ class OrbitPoseNet(nn.Module):
             nn.Conv2d(corr + 2 * ch[-1], h, 1), nn.GELU(), _conv(h, h, 2), _conv(h, h, 2), nn.Flatten(),
             nn.Linear(flat, hid), nn.GELU(),
         )  # fmt: skip
-        self.fine_correlation_proj, self.fine_pair = None, None
-        if cfg.fine_correlation_radius is not None:
-            fy, fx = cfg.fine_correlation_radius
-            self.fine_correlation_proj = nn.Conv2d(ch[0], cfg.correlation_channels, 1)
-            k, mid = 2 ** (len(ch) - 1), cfg.correlation_channels  # down to the last features' grid
-            last = nn.Conv2d(mid, h, k, k)
-            nn.init.zeros_(last.weight)
-            nn.init.zeros_(last.bias)
-            self.fine_pair = nn.Sequential(nn.Conv2d(2 * (2 * fy + 1) * (2 * fx + 1), mid, 1), nn.GELU(), last)
         self.azimuth = nn.Sequential(nn.Linear(3 * hid, hid), nn.GELU(), nn.Linear(hid, cfg.azimuth_bins))
         d = cfg.elevation_delta_bins
         self.elevation_delta = (
@@ -164,26 +148,13 @@ class OrbitPoseNet(nn.Module):
 
     def encode(self, rgb: Tensor) -> Tensor:
         """[N, 3, S, S] in [0, 1] -> features [N, C, S/4, S/4] (with the background-difference cue)."""
-        return self.encode_levels(rgb)[1]
-
-    def encode_levels(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
-        """[N, 3, S, S] in [0, 1] -> the first features [N, C0, S/2, S/2] and the last [N, C, S/4, S/4]."""
         x = torch.cat([rgb, background_difference(rgb)], 1)
-        first = self.encoder[:2](x)
-        return first, self.encoder[2:](first)
-
-    def correlation_features(self, first: Tensor, last: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Unit-normalized correlation features of the last features, and of the first ones (None without
-        ``fine_correlation_radius``)."""
-        u = F.normalize(self.correlation_proj(last), dim=1)
-        if self.fine_correlation_proj is None:
-            return u, None
-        return u, F.normalize(self.fine_correlation_proj(first), dim=1)
+        return self.encoder(x)
 
     def forward(self, rgb: Tensor) -> OrbitPoseOutput:
         """rgb [B, V, 3, S, S] in [0, 1]; view 0 is the reference."""
         b, v = rgb.shape[:2]
-        first, feats = self.encode_levels(torch.cat([rgb.flatten(0, 1), rgb[:, 0].flip(-1)], 0))
+        feats = self.encode(torch.cat([rgb.flatten(0, 1), rgb[:, 0].flip(-1)], 0))
         f = feats[: b * v].unflatten(0, (b, v))  # [B, V, C, s, s]
         g = self.view_head(f.flatten(0, 1))  # [B*V, hid]
         elevation_logits = self.elevation(g).view(b, v, -1)
@@ -192,20 +163,16 @@ class OrbitPoseNet(nn.Module):
         if v == 1:
             return OrbitPoseOutput(elevation_logits, log_radius, rgb.new_zeros(b, 1, self.cfg.azimuth_bins))
 
-        unit, fine = self.correlation_features(first, feats)
+        unit = F.normalize(self.correlation_proj(feats), dim=1)
         u = unit[: b * v].unflatten(0, (b, v))
         u_ref_m = unit[b * v :]  # [B, c, s, s]: view 0 mirrored
 
         def refs(x: Tensor) -> Tensor:  # the reference's [B, ...] for each of the V-1 other views
             return x[:, None].expand(-1, v - 1, *x.shape[1:]).flatten(0, 1)
 
-        fine_args = ()
-        if fine is not None:
-            uf = fine[: b * v].unflatten(0, (b, v))
-            fine_args = (refs(uf[:, 0]), refs(fine[b * v :]), uf[:, 1:].flatten(0, 1))
         az, de = self.pair_logits(
             refs(f[:, 0]), refs(u[:, 0]), refs(u_ref_m), refs(g[:, 0]),
-            f[:, 1:].flatten(0, 1), u[:, 1:].flatten(0, 1), g[:, 1:].flatten(0, 1), *fine_args,
+            f[:, 1:].flatten(0, 1), u[:, 1:].flatten(0, 1), g[:, 1:].flatten(0, 1),
         )  # fmt: skip
         az = az.view(b, v - 1, -1)
         azimuth_logits = torch.cat([az.new_zeros(b, 1, az.shape[-1]), az], 1)
@@ -215,32 +182,14 @@ class OrbitPoseNet(nn.Module):
         return OrbitPoseOutput(elevation_logits, log_radius, azimuth_logits, de)
 
     def pair_logits(
-        self,
-        f_ref: Tensor,
-        u_ref: Tensor,
-        u_ref_m: Tensor,
-        g_ref: Tensor,
-        f: Tensor,
-        u: Tensor,
-        g: Tensor,
-        uf_ref: Tensor | None = None,
-        uf_ref_m: Tensor | None = None,
-        uf: Tensor | None = None,
+        self, f_ref: Tensor, u_ref: Tensor, u_ref_m: Tensor, g_ref: Tensor, f: Tensor, u: Tensor, g: Tensor
     ) -> tuple[Tensor, Tensor | None]:
         """Azimuth logits [N, A] and elevation-difference logits [N, D] (None without that head) of N views
         (features f, correlation features u, view-head vectors g) relative to N reference views (the same, and
-        u_ref_m of the reference mirrored); ``uf*``: the first features' correlation features, the same way
-        (needed with ``fine_correlation_radius``)."""
+        u_ref_m of the reference mirrored)."""
         r = self.cfg.correlation_radius
         corr = torch.cat([local_correlation(u, u_ref, r), local_correlation(u, u_ref_m, r)], 1)
-        x = self.pair_head[0](torch.cat([corr, f, f_ref], 1))  # input: 2 x displacements + 2C channels
-        if self.fine_pair is not None:
-            if uf is None or uf_ref is None or uf_ref_m is None:
-                raise ValueError("OrbitPoseNet.pair_logits: this config's fine correlation needs uf, uf_ref, uf_ref_m")
-            rf = self.cfg.fine_correlation_radius
-            fine = torch.cat([local_correlation(uf, uf_ref, rf), local_correlation(uf, uf_ref_m, rf)], 1)
-            x = x + self.fine_pair(fine)
-        p = self.pair_head[1:](x)
+        p = self.pair_head(torch.cat([corr, f, f_ref], 1))  # input: 2 x displacements + 2C channels
         h = torch.cat([p, g_ref, g], -1)
         return self.azimuth(h), (self.elevation_delta(h) if self.elevation_delta is not None else None)
 
@@ -254,8 +203,8 @@ class OrbitPoseNet(nn.Module):
         probabilities (azimuth, elevation) and log radii."""
         v = rgb.shape[1]
         x = rgb[0]
-        first, feats = self.encode_levels(torch.cat([x, x.flip(-1)], 0))
-        unit, fine = self.correlation_features(first, feats)
+        feats = self.encode(torch.cat([x, x.flip(-1)], 0))
+        unit = F.normalize(self.correlation_proj(feats), dim=1)
         g_all = self.view_head(feats)
         i, j = torch.meshgrid(torch.arange(v), torch.arange(v), indexing="ij")
         off = (i != j).flatten()
@@ -263,14 +212,11 @@ class OrbitPoseNet(nn.Module):
 
         nd = self.cfg.elevation_delta_bins
 
-        def read(
-            f: Tensor, u: Tensor, u_m: Tensor, g: Tensor, uf: Tensor | None, uf_m: Tensor | None
-        ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        def read(f: Tensor, u: Tensor, u_m: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
             logits = torch.zeros(v * v, self.cfg.azimuth_bins, dtype=feats.dtype, device=feats.device)
             de = torch.zeros(v * v, nd, dtype=feats.dtype, device=feats.device) if nd else None
             if v > 1:
-                fine_args = () if uf is None or uf_m is None else (uf[i], uf_m[i], uf[j])
-                logits[off], de_off = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j], *fine_args)
+                logits[off], de_off = self.pair_logits(f[i], u[i], u_m[i], g[i], f[j], u[j], g[j])
                 if de is not None:
                     de[off] = de_off
             return (
@@ -280,10 +226,9 @@ class OrbitPoseNet(nn.Module):
                 (de.view(v, v, -1) if de is not None else None),
             )
 
-        uf, uf_m = (None, None) if fine is None else (fine[:v], fine[v:])
-        el, rad, az, de = read(feats[:v], unit[:v], unit[v:], g_all[:v], uf, uf_m)
+        el, rad, az, de = read(feats[:v], unit[:v], unit[v:], g_all[:v])
         if mirror_average:  # a mirror negates every azimuth difference and keeps every elevation
-            el_m, rad_m, az_m, de_m = read(feats[v:], unit[v:], unit[:v], g_all[v:], uf_m, uf)
+            el_m, rad_m, az_m, de_m = read(feats[v:], unit[v:], unit[:v], g_all[v:])
             rev = torch.remainder(-torch.arange(self.cfg.azimuth_bins, device=az.device), self.cfg.azimuth_bins)
             not_diag = (~torch.eye(v, dtype=torch.bool, device=az.device))[..., None]
             el = 0.5 * (el.log_softmax(-1) + el_m.log_softmax(-1))

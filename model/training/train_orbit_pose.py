@@ -237,7 +237,7 @@ def train(cfg: OrbitPoseTrainConfig) -> dict:
             missing, unexpected = net.load_state_dict(read_safetensors(Path(cfg.init_from)), strict=False)
         except RuntimeError as exc:  # a tensor of another shape
             raise InputError(f"{cfg.init_from}: weights do not fit this config ({exc})") from None
-        new_heads = ("elevation_delta.", "fine_correlation_proj.", "fine_pair.")  # what a config may add
+        new_heads = ("elevation_delta.",)  # heads this config adds to the weights it starts from
         if unexpected or any(not k.startswith(new_heads) for k in missing):
             raise InputError(
                 f"{cfg.init_from}: weights do not fit this config (missing {missing}, unexpected {unexpected})"

@@ -113,34 +113,6 @@ def test_local_correlation_matches_its_shift_and_multiply_twin_with_gradients():
             torch.testing.assert_close(x, y, atol=1e-4, rtol=1e-4)
 
 
-def test_the_fine_correlation_starts_at_zero_so_coarse_weights_read_the_same():
-    """A net with the fine correlation, loaded from a net without it, gives the same logits until trained; the
-    new branch gets gradients (it can learn) and the training's ``init_from`` accepts its missing keys."""
-    torch.manual_seed(0)
-    coarse = OrbitPoseNet(OrbitPoseConfig(elevation_delta_bins=8)).eval()
-    fine = OrbitPoseNet(dataclasses.replace(coarse.cfg, fine_correlation_radius=(2, 3))).eval()
-    missing, unexpected = fine.load_state_dict(coarse.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith(("fine_correlation_proj.", "fine_pair.")) for k in missing)
-    rgb = torch.rand(2, 3, 3, 64, 64)
-    with torch.no_grad():
-        a, b = coarse(rgb), fine(rgb)
-        pa, pb = coarse.all_pair_logits(rgb[:1]), fine.all_pair_logits(rgb[:1])
-    torch.testing.assert_close(b.azimuth_logits, a.azimuth_logits)
-    torch.testing.assert_close(b.elevation_delta_logits, a.elevation_delta_logits)
-    torch.testing.assert_close(pb.azimuth_logits, pa.azimuth_logits)
-    fine.train()
-    fine(rgb).azimuth_logits.square().sum().backward()
-    assert fine.fine_pair[-1].weight.grad.abs().sum() > 0
-    with torch.no_grad():  # once the branch is non-zero the reading changes, and the mirror symmetry still holds
-        fine.fine_pair[-1].weight.normal_(0, 0.1)
-    fine.eval()
-    with torch.no_grad():
-        m, mm = fine.all_pair_logits(rgb[:1]), fine.all_pair_logits(rgb[:1].flip(-1))
-        assert not torch.allclose(fine(rgb).azimuth_logits, a.azimuth_logits)
-    rev = torch.remainder(-torch.arange(fine.cfg.azimuth_bins), fine.cfg.azimuth_bins)
-    torch.testing.assert_close(mm.azimuth_logits[..., rev], m.azimuth_logits, atol=1e-5, rtol=0)
-
-
 def test_synchronize_finds_the_exhaustive_optimum_and_recovers_consistent_readings():
     from polysense.model.orbit_pose import synchronize, synchronize_exhaustive
 
