@@ -124,6 +124,22 @@ def _load_pil(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return arr, None
 
 
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file, from its header where PIL reads it (nothing decoded), else by
+    :func:`load_image` (EXR); the same errors as :func:`load_image`."""
+    path = Path(path)
+    if path.suffix.lower() != ".exr" and path.is_file() and path.stat().st_size > 0:
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with Image.open(path) as im:
+                return int(im.size[0]), int(im.size[1])
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+            pass  # load_image names the problem
+    rgb, _ = load_image(path)
+    return int(rgb.shape[1]), int(rgb.shape[0])
+
+
 def load_image(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """Load one image file.
 

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from polysense.core import dataset_format
-from polysense.core.image_io import load_image
+from polysense.core.image_io import image_size
 from polysense.model import checkpoint as ckpt
 from polysense.model.gaussians import GaussianSet
 from polysense.model.reconstruction import known_poses
@@ -138,7 +138,7 @@ def reconstruct_files(
     world_from_cam = None if poses is None else known_poses.read_world_from_cam(poses, image_paths)
     K_px = None
     if poses is not None:  # the file's intrinsics too, where it gives them for every image
-        sizes = [load_image(p)[0].shape[1::-1] for p in image_paths]
+        sizes = [image_size(p) for p in image_paths]  # headers only (the images are decoded once, later)
         K_px = known_poses.read_intrinsics(poses, image_paths, sizes)
     result = rec.reconstruct(
         [Path(p) for p in image_paths],

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from polysense.core import exr_io
-from polysense.core.image_io import composite_on_background, linear_to_srgb, load_image, srgb_to_linear
+from polysense.core.image_io import composite_on_background, image_size, linear_to_srgb, load_image, srgb_to_linear
 
 
 def test_png_rgb_8bit(tmp_path, rng):
@@ -92,3 +92,17 @@ def test_png_16bit_rgb_and_rgba_keep_full_precision(tmp_path, rng):
     (tmp_path / "cut16.png").write_bytes((tmp_path / "rgb16.png").read_bytes()[:60])  # truncated
     with pytest.raises(ValueError, match="cut16.png"):
         load_image(tmp_path / "cut16.png")
+
+
+def test_image_size_reads_headers_and_matches_the_decoded_image(tmp_path, rng):
+    Image.fromarray((rng.random((5, 7, 3)) * 255).astype(np.uint8)).save(tmp_path / "a.png")
+    Image.fromarray((rng.random((6, 3, 3)) * 255).astype(np.uint8)).save(tmp_path / "b.jpg")
+    exr_io.write_rgb_exr(tmp_path / "c.exr", np.full((2, 9, 3), 0.5, np.float32))
+    for name in ("a.png", "b.jpg", "c.exr"):
+        rgb, _ = load_image(tmp_path / name)
+        assert image_size(tmp_path / name) == (rgb.shape[1], rgb.shape[0])
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    with pytest.raises(ValueError, match="bad.png"):
+        image_size(tmp_path / "bad.png")
+    with pytest.raises(FileNotFoundError, match="nope.png"):
+        image_size(tmp_path / "nope.png")
