@@ -245,8 +245,8 @@ def local_correlation(a: Tensor, b: Tensor, radius: tuple[int, int]) -> Tensor:
 
     Per vertical displacement one batched matrix product of every row of ``a`` with the padded row of ``b``
     ([W, C] x [C, W + 2rx]), of which the band |dx| <= rx is kept: more arithmetic than the shift-and-multiply
-    twin (:func:`local_correlation_reference`) but in matrix products, measured 6x faster forward and backward
-    at 32 x 32 x 32 with a (2, 8) reach on one thread."""
+    twin (:func:`local_correlation_reference`) but in matrix products, measured 6.3x faster forward and backward
+    at 32 x 32 x 32 with a (2, 8) reach on one thread (docs/probes/local_correlation_speed.py)."""
     ry, rx = radius
     n, _, h, w = a.shape
     bp = F.pad(b, (rx, rx, ry, ry)).permute(0, 2, 3, 1)  # [N, H + 2ry, W + 2rx, C]
