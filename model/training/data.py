@@ -56,16 +56,6 @@ class DataConfig:
     """Objects with crc32(uid) % val_modulo == 0 are validation (0 disables)."""
     max_objects: int = 0
     """Use only the first N objects of the split (0 = all)."""
-    background_near_object: float = 0.0
-    """With ``background="random"``: the probability that an item's background is drawn within
-    ±``near_object_reach`` per channel of the object's own mean colour (over the item's views) instead of
-    uniformly. The uniform draw almost never makes such a low-contrast image; a grey object over the fixed
-    grey of inference is one (docs/notes/0023-low-contrast-masks.md)."""
-    near_object_reach: float = 0.08
-    """Half-width per channel (sRGB) of the near-object background draw."""
-    pixel_noise_max: float = 0.0
-    """With ``background="random"``: Gaussian noise of sigma ~ U(0, pixel_noise_max) on the RGB input
-    channels of each item (the targets, ``rgb`` included, stay clean)."""
 
 
 def extra_channels(sensors: tuple[str, ...]) -> int:
@@ -341,16 +331,6 @@ def sparse_depth_image(points_world: np.ndarray, K_px: np.ndarray, world_from_ca
 # --- items -----------------------------------------------------------------------------------------
 
 
-def object_mean_rgb(obj: ObjectViews, order: np.ndarray) -> np.ndarray:
-    """The object's mean straight-alpha sRGB colour [3] over the views ``order`` (alpha-weighted; grey if the
-    views show nothing)."""
-    a = obj.alpha[order].astype(np.float64)
-    total = a.sum()
-    if total <= 0:
-        return np.asarray(FIXED_BACKGROUND_RGB, np.float64)
-    return obj.rgb_premul[order].astype(np.float64).reshape(-1, 3).sum(0) / total
-
-
 def make_item(
     obj: ObjectViews,
     order: np.ndarray,
@@ -364,13 +344,8 @@ def make_item(
     normals_cam0 [V,S,S,3]; cam0_from_cam [V,4,4]; focal_frac [V] (fx / width); surface_cam0 [P,3];
     colour_points_cam0 [Pc,3] and colour_points_rgb [Pc,3] (GT pixels of *all* views, for query colours).
     """
-    drawn = background_rgb is None and cfg.background == "random"  # a training item: augmentations apply
     if background_rgb is None:
         background_rgb = rng.uniform(0.0, 1.0, 3) if cfg.background == "random" else np.asarray(FIXED_BACKGROUND_RGB)
-    if drawn and cfg.background_near_object > 0 and rng.uniform() < cfg.background_near_object:
-        background_rgb = np.clip(
-            object_mean_rgb(obj, order) + rng.uniform(-cfg.near_object_reach, cfg.near_object_reach, 3), 0.0, 1.0
-        )
     bg = np.asarray(background_rgb, np.float32)
     cam0_from_world = frames.invert_rigid(obj.world_from_cam[order[0]])
     size = cfg.image_size
@@ -389,11 +364,7 @@ def make_item(
 
     views = [per_view(int(v)) for v in order]
     rgb = np.stack([x[0] for x in views]).astype(np.float32)
-    rgb_in = rgb
-    if drawn and cfg.pixel_noise_max > 0:
-        sigma = rng.uniform(0.0, cfg.pixel_noise_max)
-        rgb_in = np.clip(rgb + rng.normal(0.0, sigma, rgb.shape), 0.0, 1.0).astype(np.float32)
-    images = np.concatenate([rgb_in, obj.extras[order].astype(np.float32)], -1).transpose(0, 3, 1, 2)
+    images = np.concatenate([rgb, obj.extras[order].astype(np.float32)], -1).transpose(0, 3, 1, 2)
     surf = frames.transform_points(cam0_from_world, obj.surface_world)
     surf = surf[rng.choice(len(surf), cfg.surface_points, replace=len(surf) < cfg.surface_points)]
     # coloured points from every view of the object (not only the input views)

@@ -14,7 +14,6 @@ from polysense.model.training.data import (
     collate,
     load_object,
     make_item,
-    object_mean_rgb,
     resize_area,
     split_of,
 )
@@ -91,32 +90,6 @@ def test_items_are_reproducible_and_orders_random(fake_root):
         np.testing.assert_array_equal(a[k], b[k])
     orders = {ds[(0, s, 4)]["cam0_from_cam"][1].tobytes() for s in range(8)}
     assert len(orders) > 1
-
-
-def test_near_object_background_and_noise_are_training_only(fake_root):
-    base = DataConfig(image_size=32, max_views=4)
-    aug = DataConfig(image_size=32, max_views=4, background_near_object=1.0, pixel_noise_max=0.05)
-    obj = load_object(fake_root / "fake-box-000", base)
-    order = np.array([1, 3])
-    mean = object_mean_rgb(obj, order)
-    inside = obj.alpha[order] > 0.999  # fully covered pixels: premultiplied = straight colour
-    np.testing.assert_allclose(mean, obj.rgb_premul[order][inside].astype(np.float64).mean(0), atol=0.02)
-    for seed in range(5):
-        item = make_item(obj, order, aug, np.random.default_rng(seed))
-        bg = item["rgb"][item["fg"] < 1e-3]  # the clean target: the drawn background exactly
-        assert np.abs(bg - bg[0]).max() < 1e-6
-        assert np.abs(bg[0] - mean).max() <= aug.near_object_reach + 1e-6
-        noise = item["images"].transpose(0, 2, 3, 1) - item["rgb"]
-        assert 0 < np.abs(noise).max() and np.abs(noise).max() < 0.5  # noisy input, clean target
-    # a fixed background (validation, inference) gets neither
-    item = make_item(obj, order, aug, np.random.default_rng(0), np.asarray([0.5, 0.5, 0.5]))
-    np.testing.assert_array_equal(item["images"].transpose(0, 2, 3, 1), item["rgb"])
-    np.testing.assert_allclose(item["rgb"][item["fg"] < 1e-3], 0.5, atol=1e-6)
-    # the defaults draw exactly what they drew before the options existed
-    a = make_item(obj, order, base, np.random.default_rng(3))
-    rng = np.random.default_rng(3)
-    bg0 = rng.uniform(0.0, 1.0, 3)
-    np.testing.assert_allclose(a["rgb"][a["fg"] < 1e-3][0], bg0, atol=1e-6)
 
 
 def test_collate_truncates_views(fake_root):
