@@ -1,8 +1,10 @@
 """Probe: a known-pose ``polysense eval --oracle-poses`` run against ``polysense compare --methods hull-gt`` on the
 same objects and views, paired per object: the mean difference of strict F@0.05 and F@0.02 at 4 and 8 views
-with its standard error over objects.
+with its standard error over objects; uids after the two files are left out (e.g. an object whose masks fail).
 
     python docs/probes/known_pose_vs_hull.py docs/eval_test8/eval_oracle/eval.json docs/eval_test8/compare_hull/compare.json
+    python docs/probes/known_pose_vs_hull.py docs/eval_test10/eval_oracle_shipped/eval.json \
+        docs/eval_test10/compare_hull/compare.json proc-rock-00010
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ import sys
 import numpy as np
 
 
-def main(eval_json: str, compare_json: str) -> None:
-    runs = json.load(open(eval_json))["records"]
+def main(eval_json: str, compare_json: str, *left_out: str) -> None:
+    runs = [r for r in json.load(open(eval_json))["records"] if r["uid"] not in left_out]
     hull = {
         (r["uid"], int(r["views"])): r["strict"]
         for r in json.load(open(compare_json))["records"]
@@ -36,4 +38,4 @@ def main(eval_json: str, compare_json: str) -> None:
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:3])
+    main(*sys.argv[1:])
